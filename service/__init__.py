@@ -1,0 +1,1 @@
+"""The wynda service: the numeric core (`service.engine`) and, around it, the I/O shell."""

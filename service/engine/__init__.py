@@ -1,0 +1,28 @@
+"""The numeric core: pure numpy in, numpy out — no Zenoh, threads, clocks or files.
+
+`WyNDAObserver` is one plant's observer (pywynda-compatible); `ObserverBank` steps many plants
+of one shape together. The recursion itself lives in `_kernel.py`.
+"""
+
+from service.engine._bank import BankStepResult, ObserverBank
+from service.engine._errors import EngineError, NumericalError, SnapshotError
+from service.engine._observer import (
+    HealthReport,
+    ObserverHistory,
+    ObserverState,
+    Variant,
+    WyNDAObserver,
+)
+
+__all__ = [
+    "BankStepResult",
+    "EngineError",
+    "HealthReport",
+    "NumericalError",
+    "ObserverBank",
+    "ObserverHistory",
+    "ObserverState",
+    "SnapshotError",
+    "Variant",
+    "WyNDAObserver",
+]

@@ -1,0 +1,210 @@
+"""`ObserverBank`: many plants of one shape (n, p), stored as rows of 2-D arrays and stepped
+together in one compiled loop.
+
+Each plant is one row of ``states`` (x̂⁻, θ̂, Px, Pθ, Γ, forgetting credit) and one row of
+``configs`` (λx, λθ, trace cap, variant, safeguards, Rx, Rθ) — the layout of `_layout.py`. The
+per-row arithmetic is the very function `WyNDAObserver.step` calls, so a bank step equals the
+single-plant step bit for bit, safeguards and validation included.
+
+Bad rows: a step over m slots validates the *batch* first (slot ids, array shapes, dtypes) and
+refuses the whole call on any error there, changing nothing. A *row* whose values are bad
+(non-finite y or Ψ) or whose update would not be finite is rejected alone: its plant is left
+untouched, its outputs are NaN, its error is in `BankStepResult.errors` under its slot, and the
+other rows still step. A fleet service must not let one broken device stall its neighbours.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from schemas.errors import InvalidArgumentError
+from service.engine import _kernel
+from service.engine._errors import NumericalError
+from service.engine._layout import Layout, layout
+from service.engine._observer import WyNDAObserver, status_error
+from service.engine._validation import as_array, check_count
+
+__all__ = ["BankStepResult", "ObserverBank"]
+
+
+@dataclass(slots=True)
+class BankStepResult:
+    """Outputs of one bank step, row r for ``slots[r]``; arrays are fresh (never bank state).
+
+    Fields are those of `ObserverState` with a leading axis of length m. Rows whose plant was
+    rejected hold NaN; `ok` tells them apart and `errors` says why, keyed by slot.
+    """
+
+    slots: np.ndarray
+    ok: np.ndarray
+    x_hat: np.ndarray
+    theta_hat: np.ndarray
+    x_pred: np.ndarray
+    theta_pred: np.ndarray
+    P_x: np.ndarray
+    P_theta: np.ndarray
+    Gamma: np.ndarray
+    K_x: np.ndarray
+    K_theta: np.ndarray
+    innovation: np.ndarray
+    theta_std: np.ndarray
+    nis: np.ndarray
+    forgetting: np.ndarray
+    errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
+
+    def raise_for_errors(self) -> None:
+        """Raise the first row's error, if any row was rejected."""
+        for error in self.errors.values():
+            raise error
+
+
+class ObserverBank:
+    """B observers of one shape in arrays (B, ·); see the module docstring.
+
+    Args:
+        n_states, n_params: the shape every plant in this bank has.
+        capacity: rows allocated up front; the bank doubles when full.
+    """
+
+    def __init__(self, n_states: int, n_params: int, *, capacity: int = 16) -> None:
+        n = check_count(n_states, "n_states")
+        p = check_count(n_params, "n_params")
+        capacity = check_count(capacity, "capacity")
+        self._layout: Layout = layout(n, p)
+        self._offsets = self._layout.offsets()
+        self._states = np.zeros((capacity, self._layout.state_size))
+        self._configs = np.zeros((capacity, self._layout.config_size))
+        self._occupied = np.zeros(capacity, dtype=bool)
+        self._free: list[int] = list(range(capacity - 1, -1, -1))
+
+    @property
+    def n_states(self) -> int:
+        return self._layout.n
+
+    @property
+    def n_params(self) -> int:
+        return self._layout.p
+
+    @property
+    def capacity(self) -> int:
+        return int(self._occupied.shape[0])
+
+    @property
+    def bytes_per_plant(self) -> int:
+        """Bytes the bank stores per plant (state row, config row and occupancy flag)."""
+        return int(
+            self._states.itemsize * (self._layout.state_size + self._layout.config_size) + 1
+        )
+
+    def __len__(self) -> int:
+        return int(self._occupied.sum())
+
+    def __contains__(self, slot: object) -> bool:
+        return isinstance(slot, int | np.integer) and 0 <= int(slot) < self.capacity and bool(
+            self._occupied[int(slot)]
+        )
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(int(s) for s in np.flatnonzero(self._occupied))
+
+    def _grow(self) -> None:
+        old = self.capacity
+        new = 2 * old
+        self._states = np.concatenate([self._states, np.zeros_like(self._states)])
+        self._configs = np.concatenate([self._configs, np.zeros_like(self._configs)])
+        self._occupied = np.concatenate([self._occupied, np.zeros(old, dtype=bool)])
+        self._free = list(range(new - 1, old - 1, -1)) + self._free
+
+    def add(self, observer: WyNDAObserver) -> int:
+        """Copy `observer` into the bank; returns its slot (stable until removed)."""
+        if not isinstance(observer, WyNDAObserver):
+            raise InvalidArgumentError(
+                "observer", "a WyNDAObserver", type(observer).__name__
+            )
+        shape = (observer.n_states, observer.n_params)
+        if shape != (self.n_states, self.n_params):
+            raise InvalidArgumentError(
+                "observer", f"(n_states, n_params) = {(self.n_states, self.n_params)}",
+                f"{shape}",
+            )
+        if not self._free:
+            self._grow()
+        slot = self._free.pop()
+        self._states[slot] = observer._state
+        self._configs[slot] = observer._cfg
+        self._occupied[slot] = True
+        return slot
+
+    def _check_slot(self, slot: Any, name: str = "slot") -> int:
+        if slot not in self:
+            raise InvalidArgumentError(name, "an occupied slot of this bank", repr(slot))
+        return int(slot)
+
+    def remove(self, slot: int) -> None:
+        """Free a slot; its number may be reused by a later `add`."""
+        slot = self._check_slot(slot)
+        self._occupied[slot] = False
+        self._states[slot] = 0.0
+        self._configs[slot] = 0.0
+        self._free.append(slot)
+
+    def get(self, slot: int) -> WyNDAObserver:
+        """An independent WyNDAObserver copy of the plant in `slot`."""
+        slot = self._check_slot(slot)
+        return WyNDAObserver._from_rows(self._layout, self._states[slot], self._configs[slot])
+
+    def set(self, slot: int, observer: WyNDAObserver) -> None:
+        """Overwrite the plant in `slot` with a copy of `observer` (same shape)."""
+        slot = self._check_slot(slot)
+        if (observer.n_states, observer.n_params) != (self.n_states, self.n_params):
+            raise InvalidArgumentError(
+                "observer", f"(n_states, n_params) = {(self.n_states, self.n_params)}",
+                f"{(observer.n_states, observer.n_params)}",
+            )
+        self._states[slot] = observer._state
+        self._configs[slot] = observer._cfg
+
+    def step(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray
+             ) -> BankStepResult:
+        """Step m distinct plants: row r of Y (m, n) and Psi (m, n, p) goes to ``slots[r]``."""
+        n, p, lay = self.n_states, self.n_params, self._layout
+        slot_array = np.asarray(slots)
+        if slot_array.ndim != 1 or (slot_array.size and slot_array.dtype.kind not in "iu"):
+            raise InvalidArgumentError(
+                "slots", "a 1-D sequence of integer slots", f"{slot_array!r}"[:120]
+            )
+        slot_array = slot_array.astype(np.int64, copy=True)
+        m = slot_array.shape[0]
+        valid = (slot_array >= 0) & (slot_array < self.capacity)
+        valid[valid] = self._occupied[slot_array[valid]]
+        if not valid.all():
+            r = int(np.flatnonzero(~valid)[0])
+            self._check_slot(int(slot_array[r]), f"slots[{r}]")
+        counts = np.bincount(slot_array, minlength=0) if m else slot_array
+        if m and counts.max() > 1:
+            raise InvalidArgumentError(
+                "slots", "distinct slots (step a plant's samples in successive calls)",
+                f"slot {int(np.argmax(counts))} repeated",
+            )
+        Y_arr = as_array(Y, "Y", (m, n))
+        Psi_arr = as_array(Psi, "Psi", (m, n, p))
+        outs = np.empty((m, lay.output_size))
+        status = np.empty(m, dtype=np.int64)
+        _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slot_array,
+                          Y_arr, Psi_arr, outs, status)
+        ok = status == _kernel.STATUS_OK
+        errors: dict[int, InvalidArgumentError | NumericalError] = {}
+        for r in np.flatnonzero(~ok):
+            outs[r] = np.nan
+            errors[int(slot_array[r])] = status_error(
+                int(status[r]), Y_arr[r], Psi_arr[r], f"Y[{r}]", f"Psi[{r}]"
+            )
+        views = {
+            name: outs[:, start : start + int(np.prod(shape))].reshape((m, *shape))
+            for name, start, shape in lay.output_fields()
+        }
+        return BankStepResult(slots=slot_array, ok=ok, errors=errors, **views)
