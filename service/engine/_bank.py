@@ -76,6 +76,7 @@ class ObserverBank:
         capacity = check_count(capacity, "capacity")
         self._layout: Layout = layout(n, p)
         self._offsets = self._layout.offsets()
+        self._scratch = _kernel.scratch_rows(n, p)
         self._states = np.zeros((capacity, self._layout.state_size))
         self._configs = np.zeros((capacity, self._layout.config_size))
         self._occupied = np.zeros(capacity, dtype=bool)
@@ -195,7 +196,7 @@ class ObserverBank:
         outs = np.empty((m, lay.output_size))
         status = np.empty(m, dtype=np.int64)
         _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slot_array,
-                          Y_arr, Psi_arr, outs, status)
+                          Y_arr, Psi_arr, outs, status, self._scratch)
         ok = status == _kernel.STATUS_OK
         errors: dict[int, InvalidArgumentError | NumericalError] = {}
         for r in np.flatnonzero(~ok):

@@ -1,4 +1,4 @@
-"""The compiled WyNDA recursion: one function steps one plant; the bank and `run` loop over it.
+"""The compiled WyNDA recursion, written once for a block of plants stepped side by side.
 
 Pure numerics: float64 arrays in, float64 arrays out, no Python objects, clocks or I/O. Every
 entry point here is called from `_observer.py` / `_bank.py`, which validate shapes and types
@@ -21,6 +21,18 @@ with priors x̂⁻, θ̂⁻, Px, Pθ, Γ::
     Γ   ← Γ⁺ − Ψ
 
 The Pθ update is written as Pθ − Kθ (Γ Pθ): O(n p²) instead of the O(p³) of (I − KθΓ) Pθ.
+
+Layout: the kernel gathers up to BLOCK plants into "structure of arrays" form — every scalar of
+the recursion becomes a row of BLOCK lanes, one lane per plant — so each operation is a long,
+branch-free loop over plants that the compiler vectorises. (A loop over one plant's tiny n × p
+matrices is dominated by loop and branch overhead: 1 µs per (2, 6) plant against 0.2 µs here.)
+A single observer is a block of one plant through the very same code, which is why a bank step
+equals the single-plant step bit for bit. No fastmath: per-plant arithmetic follows IEEE order.
+
+The small n × n systems are solved by LU *without* pivoting. The three matrices factored
+(Px + Rx, Γ Pθ Γᵀ + Rθ, Px + Rx + Γ Pθ Γᵀ) are symmetric positive definite whenever the observer
+is healthy, and elimination without pivoting is stable for those; a pivot that is not > 0
+therefore means the matrix has lost definiteness, and the step is refused.
 
 A step either commits completely or not at all: outputs are computed into the output row, and
 the plant's state row is overwritten only when every output is finite. That is what keeps one
@@ -51,367 +63,452 @@ import numpy as np
 STATUS_OK = 0
 STATUS_Y_NOT_FINITE = 1
 STATUS_PSI_NOT_FINITE = 2
-STATUS_SINGULAR_GAIN = 3  # Px + Rx cannot be inverted
-STATUS_SINGULAR_OMEGA = 4  # Γ Pθ Γᵀ + Rθ cannot be inverted
-STATUS_SINGULAR_INNOVATION = 5  # Px + Rx + Γ Pθ Γᵀ cannot be inverted (for the NIS)
+STATUS_SINGULAR_GAIN = 3  # Px + Rx is not positive definite
+STATUS_SINGULAR_OMEGA = 4  # Γ Pθ Γᵀ + Rθ is not positive definite
+STATUS_SINGULAR_INNOVATION = 5  # Px + Rx + Γ Pθ Γᵀ is not positive definite (for the NIS)
 STATUS_NOT_FINITE_RESULT = 6
 
-_CACHE = True
-# Reassociation and FMA contraction let LLVM vectorise the small reductions; "nnan"/"ninf"
-# are deliberately absent: the kernel must see NaN and inf to refuse them.
-_FASTMATH = {"reassoc", "contract", "arcp", "nsz"}
+BLOCK = 64  # plants per block: the block's working set stays in L1/L2 for (n, p) ≲ (3, 30)
+
+_JIT = {"cache": True, "error_model": "numpy", "nogil": True}
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
-def _lu_factor(A: np.ndarray, piv: np.ndarray, m: int) -> bool:  # pragma: no cover - compiled
-    """In-place LU with partial pivoting of A[:m, :m]; False if a pivot is 0, inf or NaN."""
+@nb.njit(**_JIT)
+def _lu_factor(A: np.ndarray, base: int, m: int, lanes: int, status: np.ndarray,
+               code: int) -> None:  # pragma: no cover - compiled
+    """In place, per lane: A[base + i*m + j, lane] ← the L\\U factors (Doolittle, no pivoting).
+
+    A lane whose pivot is not > 0 (or not finite) gets `code` in `status` if it had none.
+    """
     for k in range(m):
-        best = k
-        best_value = abs(A[k, k])
+        kk = base + k * m + k
+        for b in range(lanes):
+            pivot = A[kk, b]
+            if not (pivot > 0.0 and pivot < np.inf) and status[b] == 0:
+                status[b] = code
         for i in range(k + 1, m):
-            value = abs(A[i, k])
-            if value > best_value:
-                best = i
-                best_value = value
-        if not (best_value > 0.0) or best_value == np.inf:
-            return False
-        piv[k] = best
-        if best != k:
-            for j in range(m):
-                tmp = A[k, j]
-                A[k, j] = A[best, j]
-                A[best, j] = tmp
-        inv_pivot = 1.0 / A[k, k]
-        for i in range(k + 1, m):
-            A[i, k] *= inv_pivot
-            factor = A[i, k]
-            if factor != 0.0:
-                for j in range(k + 1, m):
-                    A[i, j] -= factor * A[k, j]
-    return True
+            ik = base + i * m + k
+            for b in range(lanes):
+                A[ik, b] = A[ik, b] / A[kk, b]
+            for j in range(k + 1, m):
+                ij = base + i * m + j
+                kj = base + k * m + j
+                for b in range(lanes):
+                    A[ij, b] -= A[ik, b] * A[kj, b]
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
-def _lu_solve(LU: np.ndarray, piv: np.ndarray, b: np.ndarray, m: int) -> None:  # pragma: no cover
-    """Solve (P L U) z = b in place, with the factors from `_lu_factor`."""
-    for k in range(m):
-        pk = piv[k]
-        if pk != k:
-            tmp = b[k]
-            b[k] = b[pk]
-            b[pk] = tmp
+@nb.njit(**_JIT)
+def _lu_solve(A: np.ndarray, base: int, m: int, v: np.ndarray, vbase: int,
+              lanes: int) -> None:  # pragma: no cover - compiled
+    """Per lane, solve (L U) z = v[vbase : vbase + m] in place."""
     for i in range(m):
-        acc = b[i]
         for j in range(i):
-            acc -= LU[i, j] * b[j]
-        b[i] = acc
+            ij = base + i * m + j
+            for b in range(lanes):
+                v[vbase + i, b] -= A[ij, b] * v[vbase + j, b]
     for i in range(m - 1, -1, -1):
-        acc = b[i]
         for j in range(i + 1, m):
-            acc -= LU[i, j] * b[j]
-        b[i] = acc / LU[i, i]
+            ij = base + i * m + j
+            for b in range(lanes):
+                v[vbase + i, b] -= A[ij, b] * v[vbase + j, b]
+        ii = base + i * m + i
+        for b in range(lanes):
+            v[vbase + i, b] = v[vbase + i, b] / A[ii, b]
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
-def _step_row(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on purpose
-    n: int,
-    p: int,
-    off: np.ndarray,
-    state: np.ndarray,
-    cfg: np.ndarray,
-    y: np.ndarray,
-    Psi: np.ndarray,
-    out: np.ndarray,
-    S: np.ndarray,
-    Om: np.ndarray,
-    M: np.ndarray,
-    GP: np.ndarray,
-    PGt: np.ndarray,
-    Gp: np.ndarray,
-    GpP: np.ndarray,
-    vn: np.ndarray,
-    vn2: np.ndarray,
-    vp: np.ndarray,
-    piv: np.ndarray,
-) -> int:  # pragma: no cover - compiled
-    """One WyNDA step of one plant (see the module docstring). Returns a STATUS_* code."""
+@nb.njit(**_JIT)
+def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on purpose
+    n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, Yb: np.ndarray,
+    Pb: np.ndarray, O: np.ndarray, T: np.ndarray, st: np.ndarray, lanes: int,
+) -> None:  # pragma: no cover - compiled
+    """One WyNDA step for `lanes` plants in SoA form (module docstring).
+
+    X: state rows × lanes (updated in place for lanes that succeed), C: config, Yb: y (n),
+    Pb: Ψ (n·p, row-major), O: outputs, T: scratch, st: per-lane status (in: 0, out: code).
+    """
     sx, sth, sPx, sPt, sG, scr = off[0], off[1], off[2], off[3], off[4], off[5]
     cRx, cRt = off[6], off[7]
     oxh, oxp, oth, othp, oPx, oPt = off[8], off[9], off[10], off[11], off[12], off[13]
     oG, oKx, oKt, oe, ostd, onis, ofg = (
         off[14], off[15], off[16], off[17], off[18], off[19], off[20]
     )
+    nn, np_ = n * n, n * p
+    # Scratch rows in T.
+    tS = 0
+    tOm = tS + nn
+    tM = tOm + nn
+    tGP = tM + nn
+    tPGt = tGP + np_
+    tGp = tPGt + np_
+    tGpP = tGp + np_
+    tv = tGpP + np_  # n: solve vector
+    tr = tv + n  # n: MATLAB posterior residual
+    tkte = tr + n  # p: Kθ e
+    tacc = tkte + p  # scalars per lane from here on
+    t_trace_prior, t_trace_removed, t_trace_post = tacc, tacc + 1, tacc + 2
+    t_inflate, t_credit = tacc + 3, tacc + 4
 
     for i in range(n):
-        if not np.isfinite(y[i]):
-            return STATUS_Y_NOT_FINITE
+        for b in range(lanes):
+            if not np.isfinite(Yb[i, b]) and st[b] == 0:
+                st[b] = STATUS_Y_NOT_FINITE
+    for i in range(np_):
+        for b in range(lanes):
+            if not np.isfinite(Pb[i, b]) and st[b] == 0:
+                st[b] = STATUS_PSI_NOT_FINITE
+
+    # Kx = Px (Px + Rx)⁻¹: factor (Px + Rx)ᵀ and solve Sᵀ Kx[i, :]ᵀ = Px[i, :]ᵀ row by row.
+    for i in range(n):
+        for j in range(n):
+            for b in range(lanes):
+                T[tS + i * n + j, b] = X[sPx + j * n + i, b] + C[cRx + j * n + i, b]
+    _lu_factor(T, tS, n, lanes, st, STATUS_SINGULAR_GAIN)
+    for i in range(n):
+        for j in range(n):
+            for b in range(lanes):
+                T[tv + j, b] = X[sPx + i * n + j, b]
+        _lu_solve(T, tS, n, T, tv, lanes)
+        for j in range(n):
+            for b in range(lanes):
+                O[oKx + i * n + j, b] = T[tv + j, b]
+
+    # GP = Γ Pθ (n × p): the O(n p²) product the paper form needs.
     for i in range(n):
         for j in range(p):
-            if not np.isfinite(Psi[i, j]):
-                return STATUS_PSI_NOT_FINITE
-
-    lam_x = cfg[0]
-    lam_t = cfg[1]
-    cap = cfg[2]
-    matlab = cfg[3] != 0.0
-    safe = cfg[4] != 0.0
-
-    # Kx = Px (Px + Rx)⁻¹, i.e. (Px + Rx)ᵀ Kx[i, :]ᵀ = Px[i, :]ᵀ row by row.
-    for i in range(n):
-        for j in range(n):
-            S[i, j] = state[sPx + j * n + i] + cfg[cRx + j * n + i]
-    if not _lu_factor(S, piv, n):
-        return STATUS_SINGULAR_GAIN
-    for i in range(n):
-        for j in range(n):
-            vn[j] = state[sPx + i * n + j]
-        _lu_solve(S, piv, vn, n)
-        for j in range(n):
-            out[oKx + i * n + j] = vn[j]
-
-    # GP = Γ Pθ (n × p), the one O(n p²) product the paper form needs.
-    for i in range(n):
-        for j in range(p):
-            acc = 0.0
+            r = tGP + i * p + j
+            for b in range(lanes):
+                T[r, b] = 0.0
             for k in range(p):
-                acc += state[sG + i * p + k] * state[sPt + k * p + j]
-            GP[i, j] = acc
-    if not safe:
+                g = sG + i * p + k
+                q = sPt + k * p + j
+                for b in range(lanes):
+                    T[r, b] += X[g, b] * X[q, b]
+
+    safe_all = True
+    for b in range(lanes):
+        if C[4, b] == 0.0:
+            safe_all = False
+    if not safe_all:
         # The plain recursion does not assume Pθ symmetric: Pθ Γᵀ is its own product.
         for i in range(p):
             for j in range(n):
-                acc = 0.0
+                r = tPGt + i * n + j
+                for b in range(lanes):
+                    T[r, b] = 0.0
                 for k in range(p):
-                    acc += state[sPt + i * p + k] * state[sG + j * p + k]
-                PGt[i, j] = acc
+                    q = sPt + i * p + k
+                    g = sG + j * p + k
+                    for b in range(lanes):
+                        T[r, b] += X[q, b] * X[g, b]
 
     # Ω = Γ Pθ Γᵀ + Rθ, stored transposed for the row solves of Kθ Ω = Pθ Γᵀ;
-    # M = Px + Rx + Γ Pθ Γᵀ is the innovation covariance used for the NIS.
+    # M = Px + Rx + Γ Pθ Γᵀ, the innovation covariance for the NIS.
     for i in range(n):
         for j in range(n):
-            acc = 0.0
+            r = tOm + j * n + i
+            for b in range(lanes):
+                T[r, b] = 0.0
             for k in range(p):
-                acc += GP[i, k] * state[sG + j * p + k]
-            Om[j, i] = acc + cfg[cRt + i * n + j]
-            M[i, j] = acc + state[sPx + i * n + j] + cfg[cRx + i * n + j]
-    if not _lu_factor(Om, piv, n):
-        return STATUS_SINGULAR_OMEGA
+                a = tGP + i * p + k
+                g = sG + j * p + k
+                for b in range(lanes):
+                    T[r, b] += T[a, b] * X[g, b]
+            mr = tM + i * n + j
+            for b in range(lanes):
+                T[mr, b] = T[r, b] + X[sPx + i * n + j, b] + C[cRx + i * n + j, b]
+                T[r, b] += C[cRt + i * n + j, b]
+    _lu_factor(T, tOm, n, lanes, st, STATUS_SINGULAR_OMEGA)
     for i in range(p):
-        if safe:
-            # Pθ is exactly symmetric here, so (Γ Pθ)ᵀ = Pθ Γᵀ bit for bit.
-            for j in range(n):
-                vn[j] = GP[j, i]
-        else:
-            for j in range(n):
-                vn[j] = PGt[i, j]
-        _lu_solve(Om, piv, vn, n)
         for j in range(n):
-            out[oKt + i * n + j] = vn[j]
+            # With safeguards Pθ is exactly symmetric, so (Γ Pθ)ᵀ = Pθ Γᵀ bit for bit.
+            for b in range(lanes):
+                if C[4, b] != 0.0:
+                    T[tv + j, b] = T[tGP + j * p + i, b]
+                else:
+                    T[tv + j, b] = T[tPGt + i * n + j, b]
+        _lu_solve(T, tOm, n, T, tv, lanes)
+        for j in range(n):
+            for b in range(lanes):
+                O[oKt + i * n + j, b] = T[tv + j, b]
 
     # Γ⁺ = Γ − Kx Γ
     for i in range(n):
         for j in range(p):
-            acc = 0.0
+            r = tGp + i * p + j
+            for b in range(lanes):
+                T[r, b] = 0.0
             for k in range(n):
-                acc += out[oKx + i * n + k] * state[sG + k * p + j]
-            Gp[i, j] = state[sG + i * p + j] - acc
+                kx = oKx + i * n + k
+                g = sG + k * p + j
+                for b in range(lanes):
+                    T[r, b] += O[kx, b] * X[g, b]
+            for b in range(lanes):
+                T[r, b] = X[sG + i * p + j, b] - T[r, b]
 
-    # Innovation and the corrections.
+    # Innovation and corrections: x̂ = x̂⁻ + Kx e + Γ⁺ Kθ e ; θ̂ = θ̂⁻ − Kθ e (or posterior).
     for i in range(n):
-        out[oe + i] = y[i] - state[sx + i]
+        for b in range(lanes):
+            O[oe + i, b] = Yb[i, b] - X[sx + i, b]
     for i in range(p):
-        acc = 0.0
+        r = tkte + i
+        for b in range(lanes):
+            T[r, b] = 0.0
         for j in range(n):
-            acc += out[oKt + i * n + j] * out[oe + j]
-        vp[i] = acc  # Kθ e
+            for b in range(lanes):
+                T[r, b] += O[oKt + i * n + j, b] * O[oe + j, b]
     for i in range(n):
-        acc = 0.0
+        a1 = tv + i
+        a2 = tr + i
+        for b in range(lanes):
+            T[a1, b] = 0.0
+            T[a2, b] = 0.0
         for j in range(n):
-            acc += out[oKx + i * n + j] * out[oe + j]
-        acc2 = 0.0
+            for b in range(lanes):
+                T[a1, b] += O[oKx + i * n + j, b] * O[oe + j, b]
         for k in range(p):
-            acc2 += Gp[i, k] * vp[k]
-        out[oxh + i] = state[sx + i] + (acc + acc2)
-    if matlab:
-        for i in range(n):
-            vn2[i] = y[i] - out[oxh + i]  # posterior residual
-        for i in range(p):
-            acc = 0.0
-            for j in range(n):
-                acc += out[oKt + i * n + j] * vn2[j]
-            out[oth + i] = state[sth + i] - acc
-    else:
-        for i in range(p):
-            out[oth + i] = state[sth + i] - vp[i]
+            for b in range(lanes):
+                T[a2, b] += T[tGp + i * p + k, b] * T[tkte + k, b]
+        for b in range(lanes):
+            O[oxh + i, b] = X[sx + i, b] + (T[a1, b] + T[a2, b])
+    for i in range(n):
+        for b in range(lanes):
+            T[tr + i, b] = Yb[i, b] - O[oxh + i, b]  # posterior residual (MATLAB form)
     for i in range(p):
-        out[othp + i] = out[oth + i]
+        for b in range(lanes):
+            if C[3, b] != 0.0:
+                acc = 0.0
+                for j in range(n):
+                    acc += O[oKt + i * n + j, b] * T[tr + j, b]
+                O[oth + i, b] = X[sth + i, b] - acc
+            else:
+                O[oth + i, b] = X[sth + i, b] - T[tkte + i, b]
+            O[othp + i, b] = O[oth + i, b]
 
     # Prediction: x̂⁻ ← x̂ + Ψ θ̂ ;  Γ ← Γ⁺ − Ψ
     for i in range(n):
-        acc = 0.0
+        for b in range(lanes):
+            O[oxp + i, b] = 0.0
         for j in range(p):
-            acc += Psi[i, j] * out[oth + j]
-        out[oxp + i] = out[oxh + i] + acc
+            for b in range(lanes):
+                O[oxp + i, b] += Pb[i * p + j, b] * O[oth + j, b]
+        for b in range(lanes):
+            O[oxp + i, b] = O[oxh + i, b] + O[oxp + i, b]
         for j in range(p):
-            out[oG + i * p + j] = Gp[i, j] - Psi[i, j]
+            for b in range(lanes):
+                O[oG + i * p + j, b] = T[tGp + i * p + j, b] - Pb[i * p + j, b]
 
-    # Px ← λx⁻¹ (Px − Kx Px)
-    inv_lam_x = 1.0 / lam_x
+    # Px ← λx⁻¹ (Px − Kx Px), symmetrised with safeguards.
     for i in range(n):
         for j in range(n):
-            acc = 0.0
+            r = oPx + i * n + j
+            for b in range(lanes):
+                O[r, b] = 0.0
             for k in range(n):
-                acc += out[oKx + i * n + k] * state[sPx + k * n + j]
-            out[oPx + i * n + j] = (state[sPx + i * n + j] - acc) * inv_lam_x
-    if safe:
-        for i in range(n):
-            for j in range(i + 1, n):
-                a = 0.5 * (out[oPx + i * n + j] + out[oPx + j * n + i])
-                out[oPx + i * n + j] = a
-                out[oPx + j * n + i] = a
+                for b in range(lanes):
+                    O[r, b] += O[oKx + i * n + k, b] * X[sPx + k * n + j, b]
+            for b in range(lanes):
+                O[r, b] = (X[sPx + i * n + j, b] - O[r, b]) * (1.0 / C[0, b])
+    for i in range(n):
+        for j in range(i + 1, n):
+            for b in range(lanes):
+                if C[4, b] != 0.0:
+                    a = 0.5 * (O[oPx + i * n + j, b] + O[oPx + j * n + i, b])
+                    O[oPx + i * n + j, b] = a
+                    O[oPx + j * n + i, b] = a
 
-    # Pθ ← λθ⁻¹ (Pθ − Kθ (Γ Pθ))   [MATLAB form: Γ⁺ Pθ]
-    if matlab:
+    # Pθ − Kθ (Γ Pθ)   [MATLAB form: Γ⁺ Pθ]
+    matlab_any = False
+    for b in range(lanes):
+        if C[3, b] != 0.0:
+            matlab_any = True
+    if matlab_any:
         for i in range(n):
             for j in range(p):
-                acc = 0.0
+                r = tGpP + i * p + j
+                for b in range(lanes):
+                    T[r, b] = 0.0
                 for k in range(p):
-                    acc += Gp[i, k] * state[sPt + k * p + j]
-                GpP[i, j] = acc
-    trace_prior = 0.0
-    trace_removed = 0.0
+                    for b in range(lanes):
+                        T[r, b] += T[tGp + i * p + k, b] * X[sPt + k * p + j, b]
+    for b in range(lanes):
+        T[t_trace_prior, b] = 0.0
+        T[t_trace_removed, b] = 0.0
+        T[t_trace_post, b] = 0.0
     for i in range(p):
         for j in range(p):
-            acc = 0.0
-            if matlab:
-                for k in range(n):
-                    acc += out[oKt + i * n + k] * GpP[k, j]
-            else:
-                for k in range(n):
-                    acc += out[oKt + i * n + k] * GP[k, j]
-            out[oPt + i * p + j] = state[sPt + i * p + j] - acc
+            r = oPt + i * p + j
+            for b in range(lanes):
+                O[r, b] = 0.0
+            for k in range(n):
+                kt = oKt + i * n + k
+                for b in range(lanes):
+                    if C[3, b] != 0.0:
+                        O[r, b] += O[kt, b] * T[tGpP + k * p + j, b]
+                    else:
+                        O[r, b] += O[kt, b] * T[tGP + k * p + j, b]
             if i == j:
-                trace_prior += state[sPt + i * p + i]
-                trace_removed += acc
+                for b in range(lanes):
+                    T[t_trace_prior, b] += X[sPt + i * p + i, b]
+                    T[t_trace_removed, b] += O[r, b]
+            for b in range(lanes):
+                O[r, b] = X[sPt + i * p + j, b] - O[r, b]
+        for b in range(lanes):
+            T[t_trace_post, b] += O[oPt + i * p + i, b]
 
-    if safe:
-        # Information-budgeted forgetting and the trace cap (module docstring).
-        credit = state[scr]
-        if trace_prior > 0.0 and trace_removed > 0.0:
-            credit += trace_removed / trace_prior
-        credit = min(credit, 1.0)
-        want = 1.0 - lam_t
-        gate = 1.0
-        if want > 0.0:
-            gate = min(1.0, credit / want)
-            credit -= gate * want
-        credit = max(credit, 0.0)
-        inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
-        trace_post = 0.0
-        for i in range(p):
-            trace_post += out[oPt + i * p + i]
-        if trace_post > 0.0 and trace_post * inflate > cap:
-            inflate = cap / trace_post
-        for i in range(p):
-            out[oPt + i * p + i] *= inflate
-            for j in range(i + 1, p):
-                a = 0.5 * (out[oPt + i * p + j] + out[oPt + j * p + i]) * inflate
-                out[oPt + i * p + j] = a
-                out[oPt + j * p + i] = a
-        out[ofg] = 1.0 / inflate
-        new_credit = credit
-    else:
-        inv_lam_t = 1.0 / lam_t
-        for i in range(p * p):
-            out[oPt + i] *= inv_lam_t
-        out[ofg] = lam_t
-        new_credit = state[scr]
-
+    # Forgetting. Plain: ÷ λθ. Safeguards: information-budgeted forgetting and the trace cap.
+    for b in range(lanes):
+        lam_t = C[1, b]
+        if C[4, b] != 0.0:
+            credit = X[scr, b]
+            if T[t_trace_prior, b] > 0.0 and T[t_trace_removed, b] > 0.0:
+                credit += T[t_trace_removed, b] / T[t_trace_prior, b]
+            credit = min(credit, 1.0)
+            want = 1.0 - lam_t
+            gate = 1.0
+            if want > 0.0:
+                gate = min(1.0, credit / want)
+                credit -= gate * want
+            inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
+            trace_post = T[t_trace_post, b]
+            if trace_post > 0.0 and trace_post * inflate > C[2, b]:
+                inflate = C[2, b] / trace_post
+            T[t_inflate, b] = inflate
+            T[t_credit, b] = max(credit, 0.0)
+            O[ofg, b] = 1.0 / inflate
+        else:
+            T[t_inflate, b] = 1.0 / lam_t
+            T[t_credit, b] = X[scr, b]
+            O[ofg, b] = lam_t
     for i in range(p):
-        d = out[oPt + i * p + i]
-        out[ostd + i] = np.sqrt(d) if d > 0.0 else 0.0
+        for b in range(lanes):
+            O[oPt + i * p + i, b] *= T[t_inflate, b]
+        for j in range(i + 1, p):
+            u = oPt + i * p + j
+            w = oPt + j * p + i
+            for b in range(lanes):
+                if C[4, b] != 0.0:
+                    a = 0.5 * (O[u, b] + O[w, b]) * T[t_inflate, b]
+                    O[u, b] = a
+                    O[w, b] = a
+                else:
+                    O[u, b] *= T[t_inflate, b]
+                    O[w, b] *= T[t_inflate, b]
+    for i in range(p):
+        for b in range(lanes):
+            d = O[oPt + i * p + i, b]
+            O[ostd + i, b] = np.sqrt(d) if d > 0.0 else 0.0
 
     # NIS = eᵀ (Px + Rx + Γ Pθ Γᵀ)⁻¹ e with this step's priors.
-    if not _lu_factor(M, piv, n):
-        return STATUS_SINGULAR_INNOVATION
+    _lu_factor(T, tM, n, lanes, st, STATUS_SINGULAR_INNOVATION)
     for i in range(n):
-        vn[i] = out[oe + i]
-    _lu_solve(M, piv, vn, n)
-    nis = 0.0
+        for b in range(lanes):
+            T[tv + i, b] = O[oe + i, b]
+    _lu_solve(T, tM, n, T, tv, lanes)
+    for b in range(lanes):
+        O[onis, b] = 0.0
     for i in range(n):
-        nis += out[oe + i] * vn[i]
-    out[onis] = nis
+        for b in range(lanes):
+            O[onis, b] += O[oe + i, b] * T[tv + i, b]
 
     # Commit only a fully finite result.
-    for i in range(out.shape[0]):
-        if not np.isfinite(out[i]):
-            return STATUS_NOT_FINITE_RESULT
-    for i in range(n):
-        state[sx + i] = out[oxp + i]
-    for i in range(p):
-        state[sth + i] = out[oth + i]
-    for i in range(n * n):
-        state[sPx + i] = out[oPx + i]
-    for i in range(p * p):
-        state[sPt + i] = out[oPt + i]
-    for i in range(n * p):
-        state[sG + i] = out[oG + i]
-    state[scr] = new_credit
-    return STATUS_OK
+    for r in range(O.shape[0]):
+        for b in range(lanes):
+            if st[b] == 0 and not np.isfinite(O[r, b]):
+                st[b] = STATUS_NOT_FINITE_RESULT
+    for b in range(lanes):
+        if st[b] == 0:
+            for i in range(n):
+                X[sx + i, b] = O[oxp + i, b]
+            for i in range(p):
+                X[sth + i, b] = O[oth + i, b]
+            for i in range(nn):
+                X[sPx + i, b] = O[oPx + i, b]
+            for i in range(p * p):
+                X[sPt + i, b] = O[oPt + i, b]
+            for i in range(np_):
+                X[sG + i, b] = O[oG + i, b]
+            X[scr, b] = T[t_credit, b]
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
-def _workspace(n: int, p: int):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
-    return (
-        np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, p)),
-        np.empty((p, n)), np.empty((n, p)), np.empty((n, p)), np.empty(n), np.empty(n),
-        np.empty(p), np.empty(n, dtype=np.int64),
-    )
+def scratch_rows(n: int, p: int) -> int:
+    """Rows of scratch `_step_block` needs for (n, p)."""
+    return 3 * n * n + 4 * n * p + 2 * n + p + 5
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
-def step_one(  # pragma: no cover - compiled
-    n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
-    y: np.ndarray, Psi: np.ndarray, out: np.ndarray,
-) -> int:
-    """Step one plant: `state` is updated in place on success; `out` receives the outputs."""
-    S, Om, M, GP, PGt, Gp, GpP, vn, vn2, vp, piv = _workspace(n, p)
-    return _step_row(n, p, off, state, cfg, y, Psi, out, S, Om, M, GP, PGt, Gp, GpP,
-                     vn, vn2, vp, piv)
-
-
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
+@nb.njit(**_JIT)
 def step_bank(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
 ) -> None:
-    """Step rows `slots` of a bank; row r uses Y[r], Psi[r] and writes outs[r], status[r]."""
-    S, Om, M, GP, PGt, Gp, GpP, vn, vn2, vp, piv = _workspace(n, p)
-    for r in range(slots.shape[0]):
-        s = slots[r]
-        status[r] = _step_row(n, p, off, states[s], cfgs[s], Y[r], Psi[r], outs[r],
-                              S, Om, M, GP, PGt, Gp, GpP, vn, vn2, vp, piv)
+    """Step bank rows `slots`: row r uses Y[r], Psi[r] and writes outs[r], status[r].
+
+    Plants are processed BLOCK at a time: gathered into SoA buffers, stepped, scattered back.
+    """
+    m = slots.shape[0]
+    ls, lc, lo = states.shape[1], cfgs.shape[1], outs.shape[1]
+    width = min(BLOCK, max(m, 1))
+    X = np.empty((ls, width))
+    C = np.empty((lc, width))
+    O = np.empty((lo, width))
+    Yb = np.empty((n, width))
+    Pb = np.empty((n * p, width))
+    T = np.empty((n_scratch, width))
+    st = np.empty(width, dtype=np.int64)
+    for start in range(0, m, width):
+        lanes = min(width, m - start)
+        for b in range(lanes):
+            s = slots[start + b]
+            for k in range(ls):
+                X[k, b] = states[s, k]
+            for k in range(lc):
+                C[k, b] = cfgs[s, k]
+            for i in range(n):
+                Yb[i, b] = Y[start + b, i]
+                for j in range(p):
+                    Pb[i * p + j, b] = Psi[start + b, i, j]
+            st[b] = 0
+        _step_block(n, p, off, X, C, Yb, Pb, O, T, st, lanes)
+        for b in range(lanes):
+            r = start + b
+            status[r] = st[b]
+            for k in range(lo):
+                outs[r, k] = O[k, b]
+            if st[b] == 0:
+                s = slots[r]
+                for k in range(ls):
+                    states[s, k] = X[k, b]
 
 
-@nb.njit(cache=_CACHE, error_model="numpy", fastmath=_FASTMATH)
+@nb.njit(**_JIT)
+def step_one(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
+    y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int,
+) -> int:
+    """Step one plant through the bank path (a block of one): bit-identical to the bank."""
+    status = np.zeros(1, dtype=np.int64)
+    step_bank(n, p, off, state.reshape((1, state.shape[0])), cfg.reshape((1, cfg.shape[0])),
+              np.zeros(1, dtype=np.int64), y.reshape((1, n)), Psi.reshape((1, n, p)),
+              out.reshape((1, out.shape[0])), status, n_scratch)
+    return status[0]
+
+
+@nb.njit(**_JIT)
 def run_sequence(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, out: np.ndarray, x_hat: np.ndarray, theta_hat: np.ndarray,
-    x_pred: np.ndarray, K_x: np.ndarray, K_theta: np.ndarray, innovation: np.ndarray,
-    theta_std: np.ndarray, nis: np.ndarray, forgetting: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int, x_hat: np.ndarray,
+    theta_hat: np.ndarray, x_pred: np.ndarray, K_x: np.ndarray, K_theta: np.ndarray,
+    innovation: np.ndarray, theta_std: np.ndarray, nis: np.ndarray, forgetting: np.ndarray,
 ) -> tuple[int, int]:
     """Step through a whole sequence, recording the history; stops at the first failure.
 
     Returns (status, index of the failing step or N). The caller restores the state row on
     failure so that a run is all or nothing.
     """
-    S, Om, M, GP, PGt, Gp, GpP, vn, vn2, vp, piv = _workspace(n, p)
     oxh, oxp, oth, oKx, oKt, oe, ostd, onis, ofg = (
         off[8], off[9], off[10], off[15], off[16], off[17], off[18], off[19], off[20]
     )
     for k in range(Y.shape[0]):
-        code = _step_row(n, p, off, state, cfg, Y[k], Psi[k], out, S, Om, M, GP, PGt, Gp, GpP,
-                         vn, vn2, vp, piv)
+        code = step_one(n, p, off, state, cfg, Y[k], Psi[k], out, n_scratch)
         if code != STATUS_OK:
             return code, k
         for i in range(n):

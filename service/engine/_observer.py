@@ -188,7 +188,7 @@ class WyNDAObserver:
         InvalidArgumentError: naming the first argument that is out of shape, range or finite.
     """
 
-    __slots__ = ("_cfg", "_layout", "_n", "_offsets", "_p", "_state")
+    __slots__ = ("_cfg", "_layout", "_n", "_offsets", "_p", "_scratch", "_state")
 
     _layout: Layout
     _offsets: np.ndarray
@@ -254,6 +254,7 @@ class WyNDAObserver:
         self._layout = lay
         self._n, self._p = lay.n, lay.p
         self._offsets = lay.offsets()
+        self._scratch = _kernel.scratch_rows(lay.n, lay.p)
         self._state = state
         self._cfg = cfg
 
@@ -345,7 +346,9 @@ class WyNDAObserver:
         y = as_array(y, "y", (n,))
         Psi = as_array(Psi, "Psi", (n, p))
         out = np.empty(lay.output_size)
-        status = _kernel.step_one(n, p, self._offsets, self._state, self._cfg, y, Psi, out)
+        status = _kernel.step_one(
+            n, p, self._offsets, self._state, self._cfg, y, Psi, out, self._scratch
+        )
         if status != _kernel.STATUS_OK:
             raise status_error(status, y, Psi, "y", "Psi")
         return ObserverState(
@@ -388,7 +391,7 @@ class WyNDAObserver:
         saved = self._state.copy()
         status, index = _kernel.run_sequence(
             n, p, self._offsets, self._state, self._cfg, Y_arr, Psi_arr,
-            np.empty(self._layout.output_size), history.x_hat, history.theta_hat,
+            np.empty(self._layout.output_size), self._scratch, history.x_hat, history.theta_hat,
             history.x_pred, history.K_x, history.K_theta, history.innovations,
             history.theta_std, history.nis, history.forgetting,
         )
