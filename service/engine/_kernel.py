@@ -430,30 +430,329 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
             X[scr, b] = T[t_credit, b]
 
 
+@nb.njit(**_JIT)
+def _lu_factor_1(A: np.ndarray, base: int, m: int) -> bool:  # pragma: no cover - compiled
+    """`_lu_factor` for one plant: same operations in the same order; False on a bad pivot."""
+    ok = True
+    for k in range(m):
+        kk = base + k * m + k
+        pivot = A[kk]
+        if not (pivot > 0.0 and pivot < np.inf):
+            ok = False
+        for i in range(k + 1, m):
+            ik = base + i * m + k
+            A[ik] = A[ik] / A[kk]
+            for j in range(k + 1, m):
+                A[base + i * m + j] -= A[ik] * A[base + k * m + j]
+    return ok
+
+
+@nb.njit(**_JIT)
+def _lu_solve_1(A: np.ndarray, base: int, m: int, v: np.ndarray,
+                vbase: int) -> None:  # pragma: no cover - compiled
+    """`_lu_solve` for one plant."""
+    for i in range(m):
+        for j in range(i):
+            v[vbase + i] -= A[base + i * m + j] * v[vbase + j]
+    for i in range(m - 1, -1, -1):
+        for j in range(i + 1, m):
+            v[vbase + i] -= A[base + i * m + j] * v[vbase + j]
+        v[vbase + i] = v[vbase + i] / A[base + i * m + i]
+
+
+@nb.njit(**_JIT)
+def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by statement
+    n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, y: np.ndarray,
+    Psi: np.ndarray, O: np.ndarray, T: np.ndarray,
+) -> int:  # pragma: no cover - compiled
+    """`_step_block` for a single plant, with 1-D rows instead of lanes.
+
+    Every output element is computed by the same operations in the same order as in
+    `_step_block` (only the loop nesting differs: the innermost loop runs along contiguous
+    rows instead of over a reduction, so the long products vectorise). Results are therefore
+    identical to the bank's; the contract tests check it.
+    """
+    sx, sth, sPx, sPt, sG, scr = off[0], off[1], off[2], off[3], off[4], off[5]
+    cRx, cRt = off[6], off[7]
+    oxh, oxp, oth, othp, oPx, oPt = off[8], off[9], off[10], off[11], off[12], off[13]
+    oG, oKx, oKt, oe, ostd, onis, ofg = (
+        off[14], off[15], off[16], off[17], off[18], off[19], off[20]
+    )
+    nn, np_ = n * n, n * p
+    tS = 0
+    tOm = tS + nn
+    tM = tOm + nn
+    tGP = tM + nn
+    tPGt = tGP + np_
+    tGp = tPGt + np_
+    tGpP = tGp + np_
+    tv = tGpP + np_
+    tr = tv + n
+    tkte = tr + n
+    safe = C[4] != 0.0
+    matlab = C[3] != 0.0
+
+    for i in range(n):
+        if not np.isfinite(y[i]):
+            return STATUS_Y_NOT_FINITE
+    for i in range(n):
+        for j in range(p):
+            if not np.isfinite(Psi[i, j]):
+                return STATUS_PSI_NOT_FINITE
+    status = STATUS_OK
+
+    for i in range(n):
+        for j in range(n):
+            T[tS + i * n + j] = X[sPx + j * n + i] + C[cRx + j * n + i]
+    if not _lu_factor_1(T, tS, n):
+        status = STATUS_SINGULAR_GAIN
+    for i in range(n):
+        for j in range(n):
+            T[tv + j] = X[sPx + i * n + j]
+        _lu_solve_1(T, tS, n, T, tv)
+        for j in range(n):
+            O[oKx + i * n + j] = T[tv + j]
+
+    T[tGP : tGP + np_] = 0.0
+    # Slices, not offset arithmetic, in the long inner loops: numba can then drop its
+    # negative-index checks and vectorise them (5x on a 100 x 100 axpy).
+    for i in range(n):
+        dst = T[tGP + i * p : tGP + i * p + p]
+        for k in range(p):
+            g = X[sG + i * p + k]
+            src = X[sPt + k * p : sPt + k * p + p]
+            for j in range(p):
+                dst[j] += g * src[j]
+    if not safe:
+        for i in range(n * p):
+            T[tPGt + i] = 0.0
+        for i in range(p):
+            dst = T[tPGt + i * n : tPGt + i * n + n]
+            for k in range(p):
+                q = X[sPt + i * p + k]
+                for j in range(n):
+                    dst[j] += q * X[sG + j * p + k]
+
+    T[tOm : tOm + nn] = 0.0
+    for i in range(n):
+        dst = T[tOm + i : tOm + nn : n]  # column i of the transposed Ω
+        for k in range(p):
+            a = T[tGP + i * p + k]
+            src = X[sG + k : sG + np_ : p]  # column k of Γ
+            for j in range(n):
+                dst[j] += a * src[j]
+    for i in range(n):
+        for j in range(n):
+            r = tOm + j * n + i
+            T[tM + i * n + j] = T[r] + X[sPx + i * n + j] + C[cRx + i * n + j]
+            T[r] += C[cRt + i * n + j]
+    if not _lu_factor_1(T, tOm, n) and status == STATUS_OK:
+        status = STATUS_SINGULAR_OMEGA
+    # Kθ = Pθ Γᵀ Ω⁻¹ for all p rows at once: the n × p right-hand side V = (Pθ Γᵀ)ᵀ is
+    # solved column by column in one sweep of row operations (the same arithmetic as p
+    # separate solves, vectorised along p). V lives in the GpP scratch, unused until later.
+    for j in range(n):
+        dst = T[tGpP + j * p : tGpP + j * p + p]
+        for i in range(p):
+            dst[i] = T[tGP + j * p + i] if safe else T[tPGt + i * n + j]
+    for i in range(n):
+        dst = T[tGpP + i * p : tGpP + i * p + p]
+        for j in range(i):
+            a = T[tOm + i * n + j]
+            src = T[tGpP + j * p : tGpP + j * p + p]
+            for c in range(p):
+                dst[c] -= a * src[c]
+    for i in range(n - 1, -1, -1):
+        dst = T[tGpP + i * p : tGpP + i * p + p]
+        for j in range(i + 1, n):
+            a = T[tOm + i * n + j]
+            src = T[tGpP + j * p : tGpP + j * p + p]
+            for c in range(p):
+                dst[c] -= a * src[c]
+        d = T[tOm + i * n + i]
+        for c in range(p):
+            dst[c] = dst[c] / d
+    for i in range(p):
+        for j in range(n):
+            O[oKt + i * n + j] = T[tGpP + j * p + i]
+
+    T[tGp : tGp + np_] = 0.0
+    for i in range(n):
+        dst = T[tGp + i * p : tGp + i * p + p]
+        for k in range(n):
+            kx = O[oKx + i * n + k]
+            src = X[sG + k * p : sG + k * p + p]
+            for j in range(p):
+                dst[j] += kx * src[j]
+        src = X[sG + i * p : sG + i * p + p]
+        for j in range(p):
+            dst[j] = src[j] - dst[j]
+
+    for i in range(n):
+        O[oe + i] = y[i] - X[sx + i]
+    for i in range(p):
+        T[tkte + i] = 0.0
+        for j in range(n):
+            T[tkte + i] += O[oKt + i * n + j] * O[oe + j]
+    for i in range(n):
+        T[tv + i] = 0.0
+        T[tr + i] = 0.0
+        for j in range(n):
+            T[tv + i] += O[oKx + i * n + j] * O[oe + j]
+        for k in range(p):
+            T[tr + i] += T[tGp + i * p + k] * T[tkte + k]
+        O[oxh + i] = X[sx + i] + (T[tv + i] + T[tr + i])
+    for i in range(n):
+        T[tr + i] = y[i] - O[oxh + i]
+    for i in range(p):
+        if matlab:
+            acc = 0.0
+            for j in range(n):
+                acc += O[oKt + i * n + j] * T[tr + j]
+            O[oth + i] = X[sth + i] - acc
+        else:
+            O[oth + i] = X[sth + i] - T[tkte + i]
+        O[othp + i] = O[oth + i]
+
+    for i in range(n):
+        O[oxp + i] = 0.0
+        for j in range(p):
+            O[oxp + i] += Psi[i, j] * O[oth + j]
+        O[oxp + i] = O[oxh + i] + O[oxp + i]
+        for j in range(p):
+            O[oG + i * p + j] = T[tGp + i * p + j] - Psi[i, j]
+
+    for i in range(n):
+        for j in range(n):
+            r = oPx + i * n + j
+            O[r] = 0.0
+            for k in range(n):
+                O[r] += O[oKx + i * n + k] * X[sPx + k * n + j]
+            O[r] = (X[sPx + i * n + j] - O[r]) * (1.0 / C[0])
+    if safe:
+        for i in range(n):
+            for j in range(i + 1, n):
+                a = 0.5 * (O[oPx + i * n + j] + O[oPx + j * n + i])
+                O[oPx + i * n + j] = a
+                O[oPx + j * n + i] = a
+
+    if matlab:
+        for i in range(n * p):
+            T[tGpP + i] = 0.0
+        for i in range(n):
+            dst = T[tGpP + i * p : tGpP + i * p + p]
+            for k in range(p):
+                g = T[tGp + i * p + k]
+                src = X[sPt + k * p : sPt + k * p + p]
+                for j in range(p):
+                    dst[j] += g * src[j]
+    src = tGpP if matlab else tGP
+    O[oPt : oPt + p * p] = 0.0
+    for i in range(p):
+        dst = O[oPt + i * p : oPt + i * p + p]
+        for k in range(n):
+            kt = O[oKt + i * n + k]
+            row = T[src + k * p : src + k * p + p]
+            for j in range(p):
+                dst[j] += kt * row[j]
+    trace_prior = 0.0
+    trace_removed = 0.0
+    trace_post = 0.0
+    for i in range(p):
+        trace_prior += X[sPt + i * p + i]
+        trace_removed += O[oPt + i * p + i]
+        dst = O[oPt + i * p : oPt + i * p + p]
+        src = X[sPt + i * p : sPt + i * p + p]
+        for j in range(p):
+            dst[j] = src[j] - dst[j]
+        trace_post += O[oPt + i * p + i]
+
+    lam_t = C[1]
+    if safe:
+        credit = X[scr]
+        if trace_prior > 0.0 and trace_removed > 0.0:
+            credit += trace_removed / trace_prior
+        credit = min(credit, 1.0)
+        want = 1.0 - lam_t
+        gate = 1.0
+        if want > 0.0:
+            gate = min(1.0, credit / want)
+            credit -= gate * want
+        inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
+        if trace_post > 0.0 and trace_post * inflate > C[2]:
+            inflate = C[2] / trace_post
+        new_credit = max(credit, 0.0)
+        O[ofg] = 1.0 / inflate
+    else:
+        inflate = 1.0 / lam_t
+        new_credit = X[scr]
+        O[ofg] = lam_t
+    for i in range(p):
+        O[oPt + i * p + i] *= inflate
+        row = O[oPt + i * p : oPt + i * p + p]
+        col = O[oPt + i : oPt + p * p : p]
+        if safe:
+            for j in range(i + 1, p):
+                a = 0.5 * (row[j] + col[j]) * inflate
+                row[j] = a
+                col[j] = a
+        else:
+            for j in range(i + 1, p):
+                row[j] *= inflate
+                col[j] *= inflate
+    for i in range(p):
+        d = O[oPt + i * p + i]
+        O[ostd + i] = np.sqrt(d) if d > 0.0 else 0.0
+
+    if not _lu_factor_1(T, tM, n) and status == STATUS_OK:
+        status = STATUS_SINGULAR_INNOVATION
+    for i in range(n):
+        T[tv + i] = O[oe + i]
+    _lu_solve_1(T, tM, n, T, tv)
+    O[onis] = 0.0
+    for i in range(n):
+        O[onis] += O[oe + i] * T[tv + i]
+
+    if status != STATUS_OK:
+        return status
+    for value in O:
+        if not np.isfinite(value):
+            return STATUS_NOT_FINITE_RESULT
+    X[sx : sx + n] = O[oxp : oxp + n]
+    X[sth : sth + p] = O[oth : oth + p]
+    X[sPx : sPx + nn] = O[oPx : oPx + nn]
+    X[sPt : sPt + p * p] = O[oPt : oPt + p * p]
+    X[sG : sG + np_] = O[oG : oG + np_]
+    X[scr] = new_credit
+    return STATUS_OK
+
+
 def scratch_rows(n: int, p: int) -> int:
     """Rows of scratch `_step_block` needs for (n, p)."""
     return 3 * n * n + 4 * n * p + 2 * n + p + 5
 
 
 @nb.njit(**_JIT)
-def step_bank(  # pragma: no cover - compiled
-    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
-) -> None:
-    """Step bank rows `slots`: row r uses Y[r], Psi[r] and writes outs[r], status[r].
+def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width: int):  # type: ignore[no-untyped-def]  # noqa: E501  # pragma: no cover
+    """SoA buffers for blocks of `width` plants: X, C, O, Yb, Pb, T, st."""
+    return (
+        np.empty((ls, width)), np.empty((lc, width)), np.empty((lo, width)),
+        np.empty((n, width)), np.empty((n * p, width)), np.empty((n_scratch, width)),
+        np.empty(width, dtype=np.int64),
+    )
 
-    Plants are processed BLOCK at a time: gathered into SoA buffers, stepped, scattered back.
-    """
+
+@nb.njit(**_JIT)
+def _step_rows(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, X: np.ndarray,
+    C: np.ndarray, O: np.ndarray, Yb: np.ndarray, Pb: np.ndarray, T: np.ndarray,
+    st: np.ndarray,
+) -> None:
+    """Gather rows `slots` block by block into the SoA buffers, step, scatter back."""
     m = slots.shape[0]
     ls, lc, lo = states.shape[1], cfgs.shape[1], outs.shape[1]
-    width = min(BLOCK, max(m, 1))
-    X = np.empty((ls, width))
-    C = np.empty((lc, width))
-    O = np.empty((lo, width))
-    Yb = np.empty((n, width))
-    Pb = np.empty((n * p, width))
-    T = np.empty((n_scratch, width))
-    st = np.empty(width, dtype=np.int64)
+    width = X.shape[1]
     for start in range(0, m, width):
         lanes = min(width, m - start)
         for b in range(lanes):
@@ -480,16 +779,25 @@ def step_bank(  # pragma: no cover - compiled
 
 
 @nb.njit(**_JIT)
+def step_bank(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+) -> None:
+    """Step bank rows `slots`: row r uses Y[r], Psi[r] and writes outs[r], status[r]."""
+    width = min(BLOCK, max(slots.shape[0], 1))
+    X, C, O, Yb, Pb, T, st = _workspace(
+        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+    )
+    _step_rows(n, p, off, states, cfgs, slots, Y, Psi, outs, status, X, C, O, Yb, Pb, T, st)
+
+
+@nb.njit(**_JIT)
 def step_one(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
     y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int,
 ) -> int:
-    """Step one plant through the bank path (a block of one): bit-identical to the bank."""
-    status = np.zeros(1, dtype=np.int64)
-    step_bank(n, p, off, state.reshape((1, state.shape[0])), cfg.reshape((1, cfg.shape[0])),
-              np.zeros(1, dtype=np.int64), y.reshape((1, n)), Psi.reshape((1, n, p)),
-              out.reshape((1, out.shape[0])), status, n_scratch)
-    return status[0]
+    """Step one plant in place (its state row commits only on success); returns a status."""
+    return _step_plant(n, p, off, state, cfg, y, Psi, out, np.empty(n_scratch))
 
 
 @nb.njit(**_JIT)
@@ -507,8 +815,9 @@ def run_sequence(  # pragma: no cover - compiled
     oxh, oxp, oth, oKx, oKt, oe, ostd, onis, ofg = (
         off[8], off[9], off[10], off[15], off[16], off[17], off[18], off[19], off[20]
     )
+    scratch = np.empty(n_scratch)
     for k in range(Y.shape[0]):
-        code = step_one(n, p, off, state, cfg, Y[k], Psi[k], out, n_scratch)
+        code = _step_plant(n, p, off, state, cfg, Y[k], Psi[k], out, scratch)
         if code != STATUS_OK:
             return code, k
         for i in range(n):
