@@ -1,0 +1,144 @@
+"""Engine benchmark: wynda's observer and bank against pywynda 0.1.2, side by side in one run.
+
+    python bench/engine.py            # full: the figures quoted in issue notes
+    python bench/engine.py --quick    # a few seconds, for smoke runs
+
+Prints, for each case, wynda's and pywynda's time per step (median of `--repeats` timed runs,
+with the min-max spread) and their ratio, plus memory per plant in the bank. The targets
+(issue "identification core"): (2, 6) step ≤ 0.35x pywynda, (10, 100) ≤ 0.4x; 10,000 plants of
+(2, 6) through the bank ≤ 1/50 of a loop over 10,000 pywynda observers; ≤ 3 kB per plant.
+Both sides run the same data with safeguards at their defaults (wynda: on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import pywynda  # noqa: E402
+
+from service.engine import ObserverBank, WyNDAObserver  # noqa: E402
+
+
+def observer_args(n: int, p: int) -> tuple[object, ...]:
+    return (n, p, 0.995, 0.999, 0.1 * np.eye(n), 0.1 * np.eye(p), np.eye(n), np.eye(n),
+            np.zeros(n), np.zeros(p))
+
+
+def timed(fn: Callable[[], None], repeats: int) -> tuple[float, float, float]:
+    """(median, min, max) seconds of `repeats` calls of fn."""
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples), min(samples), max(samples)
+
+
+def single_step_case(n: int, p: int, steps: int, repeats: int) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    Y = rng.normal(size=(steps, n))
+    Psi = 0.1 * rng.normal(size=(steps, n, p))
+    ours = WyNDAObserver(*observer_args(n, p))  # type: ignore[arg-type]
+    theirs = pywynda.WyNDAObserver(*observer_args(n, p))
+    ours.step(Y[0], Psi[0])  # compile / warm caches outside the timing
+
+    def run_ours() -> None:
+        for k in range(steps):
+            ours.step(Y[k], Psi[k])
+
+    def run_theirs() -> None:
+        for k in range(steps):
+            theirs.step(Y[k], Psi[k])
+
+    # Interleave the two so that machine noise hits both alike.
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(timed(run_ours, 1)[0] / steps)
+        b.append(timed(run_theirs, 1)[0] / steps)
+    return {"wynda": statistics.median(a), "wynda_min": min(a), "wynda_max": max(a),
+            "pywynda": statistics.median(b), "pywynda_min": min(b), "pywynda_max": max(b)}
+
+
+def bank_case(plants: int, repeats: int) -> dict[str, float]:
+    n, p = 2, 6
+    rng = np.random.default_rng(1)
+    Y = rng.normal(size=(plants, n))
+    Psi = 0.1 * rng.normal(size=(plants, n, p))
+    template = WyNDAObserver(*observer_args(n, p))  # type: ignore[arg-type]
+    bank = ObserverBank(n, p, capacity=plants)
+    slots = np.array([bank.add(template) for _ in range(plants)])
+    bank.step(slots[:2], Y[:2], Psi[:2])  # compile outside the timing
+    loop = [pywynda.WyNDAObserver(*observer_args(n, p)) for _ in range(plants)]
+
+    def run_bank() -> None:
+        bank.step(slots, Y, Psi)
+
+    def run_loop() -> None:
+        for i, observer in enumerate(loop):
+            observer.step(Y[i], Psi[i])
+
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(timed(run_bank, 1)[0])
+        b.append(timed(run_loop, 1)[0])
+
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    probe = ObserverBank(n, p, capacity=1000)
+    for _ in range(1000):
+        probe.add(template)
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    traced = sum(s.size_diff for s in after.compare_to(before, "filename")) / 1000
+    return {"wynda": statistics.median(a), "wynda_min": min(a), "wynda_max": max(a),
+            "pywynda": statistics.median(b), "pywynda_min": min(b), "pywynda_max": max(b),
+            "bytes_per_plant": float(bank.bytes_per_plant), "traced_bytes_per_plant": traced}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="few steps and repeats")
+    parser.add_argument("--repeats", type=int, default=None)
+    args = parser.parse_args(argv)
+    repeats = args.repeats or (3 if args.quick else 7)
+    steps = 300 if args.quick else 3000
+    plants = 1000 if args.quick else 10_000
+
+    print(f"# wynda engine benchmark — python {platform.python_version()}, numpy "
+          f"{np.__version__}, {platform.machine()}, repeats {repeats} (median [min-max])")
+    targets = {(2, 6): 0.35, (3, 30): None, (10, 100): 0.4}
+    print(f"{'case':<24}{'wynda':>22}{'pywynda':>22}{'ratio':>9}{'target':>9}")
+    for (n, p), target in targets.items():
+        r = single_step_case(n, p, steps if p < 100 else steps // 3, repeats)
+        ratio = r["wynda"] / r["pywynda"]
+        print(f"{f'step ({n}, {p})':<24}"
+              f"{r['wynda'] * 1e6:>9.2f} µs [{r['wynda_min'] * 1e6:.1f}-{r['wynda_max'] * 1e6:.1f}]"
+              f"{r['pywynda'] * 1e6:>9.2f} µs [{r['pywynda_min'] * 1e6:.1f}-"
+              f"{r['pywynda_max'] * 1e6:.1f}]{ratio:>9.3f}"
+              f"{'≤ ' + str(target) if target else '':>9}"
+              f"{'' if target is None else ('  ok' if ratio <= target else '  MISSED')}")
+    r = bank_case(plants, repeats)
+    ratio = r["wynda"] / r["pywynda"]
+    print(f"{f'{plants} plants (2, 6)':<24}"
+          f"{r['wynda'] * 1e3:>9.2f} ms [{r['wynda_min'] * 1e3:.1f}-{r['wynda_max'] * 1e3:.1f}]"
+          f"{r['pywynda'] * 1e3:>9.1f} ms [{r['pywynda_min'] * 1e3:.0f}-"
+          f"{r['pywynda_max'] * 1e3:.0f}]{ratio:>9.4f}{'≤ 0.02':>9}"
+          f"{'  ok' if ratio <= 0.02 else '  MISSED'}  (1/{1 / ratio:.0f})")
+    print(f"bank memory per plant: {r['bytes_per_plant']:.0f} B stored, "
+          f"{r['traced_bytes_per_plant']:.0f} B traced by tracemalloc (goal ≤ 3000 B)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
