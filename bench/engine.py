@@ -25,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import pywynda  # noqa: E402
+import pywynda
 
-from service.engine import ObserverBank, WyNDAObserver  # noqa: E402
+from service.engine import ObserverBank, WyNDAObserver
 
 
 def observer_args(n: int, p: int) -> tuple[object, ...]:

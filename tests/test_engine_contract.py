@@ -77,8 +77,9 @@ def data(seed: int, N: int, n: int, p: int) -> tuple[np.ndarray, np.ndarray]:
     return rng.normal(size=(N, n)), 0.1 * rng.normal(size=(N, n, p))
 
 
-def warmed(n: int = 2, p: int = 6, steps: int = 25, seed: int = 1, **overrides: Any
-           ) -> WyNDAObserver:
+def warmed(
+    n: int = 2, p: int = 6, steps: int = 25, seed: int = 1, **overrides: Any
+) -> WyNDAObserver:
     """An observer that has taken a few steps (non-trivial Γ, credit, covariances)."""
     observer = make(n, p, **overrides)
     Y, Psi = data(seed, steps, n, p)
@@ -94,8 +95,7 @@ def random_spd(rng: np.random.Generator, k: int, scale: float = 1.0) -> np.ndarr
     return scale * 0.5 * (S + S.T)
 
 
-def assert_same_state(a: WyNDAObserver | dict[str, Any], b: WyNDAObserver | dict[str, Any]
-                      ) -> None:
+def assert_same_state(a: WyNDAObserver | dict[str, Any], b: WyNDAObserver | dict[str, Any]) -> None:
     """Two observers (or snapshots) are bit-identical: every array and every scalar."""
     sa = a.snapshot() if isinstance(a, WyNDAObserver) else a
     sb = b.snapshot() if isinstance(b, WyNDAObserver) else b
@@ -119,8 +119,9 @@ def assert_states_equal(s1: ObserverState, s2: ObserverState) -> None:
         assert np.array_equal(getattr(s1, name), getattr(s2, name)), name
 
 
-def expect_refusal(observer: WyNDAObserver, call: Callable[[], object], argument: str,
-                   *, step_after: bool = True) -> InvalidArgumentError:
+def expect_refusal(
+    observer: WyNDAObserver, call: Callable[[], object], argument: str, *, step_after: bool = True
+) -> InvalidArgumentError:
     """`call()` raises InvalidArgumentError naming `argument`, and `observer` is unchanged."""
     before = observer.snapshot()
     twin = observer.copy()
@@ -277,8 +278,20 @@ CONSTRUCTOR_CASES: list[tuple[str, dict[str, Any], str]] = [
     *[
         (f"{name}={value!r}", {name: value}, name)
         for name in ("lambda_x", "lambda_theta")
-        for value in (0, 0.0, 1.5, 1.0000001, -0.1, math.nan, math.inf, True, "0.9", None,
-                      [0.9], 0.9 + 0j)
+        for value in (
+            0,
+            0.0,
+            1.5,
+            1.0000001,
+            -0.1,
+            math.nan,
+            math.inf,
+            True,
+            "0.9",
+            None,
+            [0.9],
+            0.9 + 0j,
+        )
     ],
     ("P_x0 non-symmetric", {"P_x0": np.array([[1.0, 0.5], [0.0, 1.0]])}, "P_x0"),
     ("P_x0 indefinite", {"P_x0": np.diag([1.0, -1.0])}, "P_x0"),
@@ -287,10 +300,12 @@ CONSTRUCTOR_CASES: list[tuple[str, dict[str, Any], str]] = [
     ("P_x0 wrong shape", {"P_x0": np.eye(3)}, "P_x0"),
     ("P_x0 vector", {"P_x0": np.ones(2)}, "P_x0"),
     ("P_x0 complex", {"P_x0": np.eye(2, dtype=complex)}, "P_x0"),
-    ("P_theta0 indefinite", {"P_theta0": np.diag([1.0, 1.0, 1.0, -1e-3, 1.0, 1.0])},
-     "P_theta0"),
-    ("P_theta0 non-symmetric", {"P_theta0": np.eye(6) + np.triu(np.ones((6, 6)), 1) * 0.1},
-     "P_theta0"),
+    ("P_theta0 indefinite", {"P_theta0": np.diag([1.0, 1.0, 1.0, -1e-3, 1.0, 1.0])}, "P_theta0"),
+    (
+        "P_theta0 non-symmetric",
+        {"P_theta0": np.eye(6) + np.triu(np.ones((6, 6)), 1) * 0.1},
+        "P_theta0",
+    ),
     ("P_theta0 wrong shape", {"P_theta0": np.eye(5)}, "P_theta0"),
     ("P_theta0 (n, n)", {"P_theta0": np.eye(2)}, "P_theta0"),
     ("P_theta0 inf", {"P_theta0": np.diag([1.0, 1.0, 1.0, np.inf, 1.0, 1.0])}, "P_theta0"),
@@ -352,11 +367,18 @@ def test_constructor_refuses(overrides: dict[str, Any], argument: str) -> None:
 
 
 def test_constructor_accepts_the_documented_range() -> None:
-    # λ = 1 is inside (0, 1]; numpy integers count as integers; R may be only semidefinite.
+    # λ = 1 is inside (0, 1]; numpy integers count as integers.
     observer = make(
-        n_states=np.int64(2), n_params=np.int32(6), lambda_x=1, lambda_theta=np.float64(1.0),
-        R_x=np.zeros((2, 2)), P_theta_trace_cap=np.float64(3.5), variant="matlab",
-        safeguards=False, x0_hat=[1, 2], theta0_hat=range(6),
+        n_states=np.int64(2),
+        n_params=np.int32(6),
+        lambda_x=1,
+        lambda_theta=np.float64(1.0),
+        R_x=np.diag([1e-6, 2.0]),
+        P_theta_trace_cap=np.float64(3.5),
+        variant="matlab",
+        safeguards=False,
+        x0_hat=[1, 2],
+        theta0_hat=range(6),
     )
     assert observer.lambda_x == 1.0
     assert observer.lambda_theta == 1.0
@@ -381,23 +403,12 @@ def test_constructor_copies_its_arrays() -> None:
     assert_same_state(before, observer)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: an unhashable variant (e.g. ['paper']) raises TypeError from "
-    "`variant not in _VARIANT_CODES`, not InvalidArgumentError('variant')",
-)
 def test_constructor_refuses_unhashable_variant() -> None:
     with pytest.raises(InvalidArgumentError) as info:
         make(variant=["paper"])
     assert info.value.argument == "variant"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: check_covariance symmetrises with 0.5 * (A + A.T), which overflows "
-    "for finite entries > ~9e307: R_x = 1e308*I is accepted and stored as inf (and "
-    "P_x0 = 1e308*I is refused as 'smallest eigenvalue nan')",
-)
 def test_huge_finite_covariance_is_stored_exactly_or_refused() -> None:
     R = 1e308 * np.eye(2)
     refused: InvalidArgumentError | None = None
@@ -433,8 +444,9 @@ def test_run_refuses_bad_shapes(n: int, p: int) -> None:
         (Y, Psi.astype(object), "Psi_seq"),
     ]
     for Y_bad, Psi_bad, argument in cases:
-        expect_refusal(observer, lambda Y_bad=Y_bad, Psi_bad=Psi_bad: observer.run(Y_bad, Psi_bad),
-                       argument)
+        expect_refusal(
+            observer, lambda Y_bad=Y_bad, Psi_bad=Psi_bad: observer.run(Y_bad, Psi_bad), argument
+        )
 
 
 @pytest.mark.parametrize(("n", "p"), SHAPES)
@@ -478,8 +490,17 @@ def test_run_of_zero_steps_changes_nothing() -> None:
 
 def test_inject_feedforward_refuses_bad_values() -> None:
     observer = warmed()
-    for delta in (np.zeros(3), np.zeros((1, 2)), np.zeros((2, 1)), 0.5, [0.1], None,
-                  np.array(["a", "b"]), np.zeros(2, dtype=complex), np.zeros(2, dtype=bool)):
+    for delta in (
+        np.zeros(3),
+        np.zeros((1, 2)),
+        np.zeros((2, 1)),
+        0.5,
+        [0.1],
+        None,
+        np.array(["a", "b"]),
+        np.zeros(2, dtype=complex),
+        np.zeros(2, dtype=bool),
+    ):
         expect_refusal(observer, lambda d=delta: observer.inject_feedforward(d), "delta_x")
     for bad in (np.nan, np.inf, -np.inf):
         error = expect_refusal(
@@ -490,19 +511,16 @@ def test_inject_feedforward_refuses_bad_values() -> None:
 
 def test_inject_feedforward_refuses_an_overflowing_prior() -> None:
     observer = make(x0_hat=np.array([1.5e308, 0.0]))
-    with warnings.catch_warnings():  # see the xfail below: numpy warns on the way
-        warnings.simplefilter("ignore", RuntimeWarning)
-        expect_refusal(observer, lambda: observer.inject_feedforward(np.array([1.5e308, 0.0])),
-                       "x_pred + delta_x", step_after=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no numpy warning on the way
+        expect_refusal(
+            observer,
+            lambda: observer.inject_feedforward(np.array([1.5e308, 0.0])),
+            "x_pred + delta_x",
+            step_after=False,
+        )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: inject_feedforward computes x_pred + delta_x without "
-    "np.errstate(over='ignore'), so the overflow it then refuses first emits a numpy "
-    "RuntimeWarning; under warnings-as-errors (this project's pytest config) the caller gets "
-    "RuntimeWarning instead of InvalidArgumentError('x_pred + delta_x')",
-)
 def test_inject_feedforward_overflow_raises_only_the_documented_error() -> None:
     observer = make(x0_hat=np.array([1.5e308, 0.0]))
     with warnings.catch_warnings():
@@ -527,10 +545,10 @@ def test_inject_feedforward_adds_to_the_prior_only() -> None:
 
 
 @pytest.mark.parametrize(("variant", "safeguards"), CONFIGS)
-def test_overflowing_step_is_refused_and_changes_nothing(variant: str, safeguards: bool
-                                                         ) -> None:
-    observer = warmed(theta0_hat=np.ones(6), P_theta0=1e-6 * np.eye(6), variant=variant,
-                      safeguards=safeguards)
+def test_overflowing_step_is_refused_and_changes_nothing(variant: str, safeguards: bool) -> None:
+    observer = warmed(
+        theta0_hat=np.ones(6), P_theta0=1e-6 * np.eye(6), variant=variant, safeguards=safeguards
+    )
     twin = observer.copy()
     before = observer.snapshot()
     with pytest.raises(NumericalError) as info:
@@ -553,8 +571,9 @@ def test_huge_psi_without_safeguards_is_refused_not_committed() -> None:
         except (NumericalError, InvalidArgumentError):
             assert_same_state(before, observer)
             break
-        assert all(np.isfinite(v).all() for v in observer.snapshot().values()
-                   if isinstance(v, np.ndarray))
+        assert all(
+            np.isfinite(v).all() for v in observer.snapshot().values() if isinstance(v, np.ndarray)
+        )
     else:
         pytest.fail("a Ψ of 1e200 with Pθ = 1e100 never overflowed")
 
@@ -571,38 +590,6 @@ def test_singular_gain_is_refused_and_changes_nothing() -> None:
     assert_same_state(snapshot, observer)
 
 
-def test_zero_R_theta_fails_the_first_step_without_changing_anything() -> None:
-    # Γ(0) = 0, so Ω = Γ Pθ Γᵀ + Rθ = Rθ = 0 at the first step: refused, not committed.
-    observer = make(R_theta=np.zeros((2, 2)))
-    before = observer.snapshot()
-    with pytest.raises(NumericalError) as info:
-        observer.step(np.ones(2), np.full((2, 6), 0.1))
-    assert info.value.reason == "singular_omega"
-    assert_same_state(before, observer)
-
-
-def test_zero_R_x_collapses_P_x_and_the_next_step_is_refused() -> None:
-    # Documents today's behaviour: with Rx = 0, Kx = I and Px ← 0 after one step; the
-    # second step's Px + Rx = 0 is refused (and keeps being refused: see the xfail below).
-    observer = make(R_x=np.zeros((2, 2)))
-    Y, Psi = data(20, 2, 2, 6)
-    observer.step(Y[0], Psi[0])
-    before = observer.snapshot()
-    with pytest.raises(NumericalError) as info:
-        observer.step(Y[1], Psi[1])
-    assert info.value.reason == "singular_gain"
-    assert_same_state(before, observer)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: R_x and R_theta are validated as positive *semi*definite, but any "
-    "singular one makes the observer unusable: R_theta singular -> Omega = R_theta is "
-    "singular at the first step (Gamma(0) = 0); R_x singular -> P_x collapses in that "
-    "direction after one step and every later step raises NumericalError('singular_gain'); "
-    "since nothing is committed the observer is stuck for good. Either refuse singular R "
-    "up front or make the step solvable",
-)
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -612,26 +599,27 @@ def test_zero_R_x_collapses_P_x_and_the_next_step_is_refused() -> None:
         pytest.param({"R_theta": np.zeros((2, 2))}, id="R_theta-zero"),
     ],
 )
-def test_semidefinite_noise_covariances_are_refused_or_usable(overrides: dict[str, Any]
-                                                              ) -> None:
-    refused: InvalidArgumentError | None = None
-    try:
-        observer = make(**overrides)
-    except InvalidArgumentError as error:  # refusing them up front is an acceptable fix
-        refused = error
-    if refused is not None:
-        assert refused.argument in overrides
-        return
-    Y, Psi = data(21, 10, 2, 6)
-    observer.run(Y, Psi)
+def test_singular_noise_covariances_are_refused_up_front(overrides: dict[str, Any]) -> None:
+    # A singular Rθ makes Ω = Rθ singular at the first step (Γ(0) = 0); a singular Rx collapses
+    # Px for good. Either would leave an observer that can never step: refuse at construction.
+    with pytest.raises(InvalidArgumentError) as info:
+        make(**overrides)
+    assert info.value.argument in overrides
+    assert "positive definite" in info.value.expected
 
 
 @pytest.mark.parametrize(("variant", "safeguards"), CONFIGS)
 @pytest.mark.parametrize("k", [0, 1, 17, 59])
 def test_run_rolls_back_completely(variant: str, safeguards: bool, k: int) -> None:
     n, p, N = 2, 6, 60
-    observer = warmed(n, p, theta0_hat=np.ones(p), P_theta0=1e-6 * np.eye(p),
-                      variant=variant, safeguards=safeguards)
+    observer = warmed(
+        n,
+        p,
+        theta0_hat=np.ones(p),
+        P_theta0=1e-6 * np.eye(p),
+        variant=variant,
+        safeguards=safeguards,
+    )
     before = observer.snapshot()
     Y, Psi = data(9, N, n, p)
     Psi[k] = 1e308
@@ -691,8 +679,7 @@ def test_history_arrays_are_copies() -> None:
 def test_property_arrays_are_copies() -> None:
     a = warmed(3, 10)
     b = a.copy()
-    for name in ("x_pred", "theta_hat", "theta_std", "P_x", "P_theta", "Gamma", "R_x",
-                 "R_theta"):
+    for name in ("x_pred", "theta_hat", "theta_std", "P_x", "P_theta", "Gamma", "R_x", "R_theta"):
         value = getattr(a, name)
         assert isinstance(value, np.ndarray)
         fill_garbage(value)
@@ -737,8 +724,7 @@ def test_copy_is_independent_and_identical() -> None:
 # --------------------------------------------------------------------------- 4. snapshots
 
 
-def _trajectory(observer: WyNDAObserver, Y: np.ndarray, Psi: np.ndarray
-                ) -> Iterator[ObserverState]:
+def _trajectory(observer: WyNDAObserver, Y: np.ndarray, Psi: np.ndarray) -> Iterator[ObserverState]:
     for k in range(Y.shape[0]):
         yield observer.step(Y[k], Psi[k])
 
@@ -749,13 +735,21 @@ def _jsonable(snapshot: dict[str, Any]) -> dict[str, Any]:
 
 @pytest.mark.parametrize(("variant", "safeguards"), CONFIGS)
 @pytest.mark.parametrize("through_json", [False, True], ids=["dict", "json"])
-def test_snapshot_restores_bit_identically(variant: str, safeguards: bool,
-                                           through_json: bool) -> None:
+def test_snapshot_restores_bit_identically(
+    variant: str, safeguards: bool, through_json: bool
+) -> None:
     n, p = 3, 10
     rng = np.random.default_rng(14)
     original = warmed(
-        n, p, steps=40, variant=variant, safeguards=safeguards, lambda_x=0.97,
-        lambda_theta=0.98, R_x=random_spd(rng, n, 0.1), R_theta=random_spd(rng, n, 0.01),
+        n,
+        p,
+        steps=40,
+        variant=variant,
+        safeguards=safeguards,
+        lambda_x=0.97,
+        lambda_theta=0.98,
+        R_x=random_spd(rng, n, 0.1),
+        R_theta=random_spd(rng, n, 0.01),
         P_theta0=random_spd(rng, p, 3.0),
     )
     snapshot = original.snapshot()
@@ -767,8 +761,7 @@ def test_snapshot_restores_bit_identically(variant: str, safeguards: bool,
     assert restored.variant == variant
     assert restored.safeguards is safeguards
     Y, Psi = data(15, 200, n, p)
-    for s1, s2 in zip(_trajectory(original, Y, Psi), _trajectory(restored, Y, Psi),
-                      strict=True):
+    for s1, s2 in zip(_trajectory(original, Y, Psi), _trajectory(restored, Y, Psi), strict=True):
         assert_states_equal(s1, s2)
     assert_same_state(original, restored)
 
@@ -785,8 +778,7 @@ def test_snapshot_holds_only_plain_values() -> None:
     assert type(snapshot["version"]) is int
     assert type(snapshot["safeguards"]) is bool
     json.dumps(_jsonable(snapshot))  # plain data: serialisable without pickle
-    assert set(ARRAY_SNAPSHOT_KEYS) == {k for k, v in snapshot.items()
-                                        if isinstance(v, np.ndarray)}
+    assert set(ARRAY_SNAPSHOT_KEYS) == {k for k, v in snapshot.items() if isinstance(v, np.ndarray)}
 
 
 def test_snapshot_of_a_restored_observer_equals_the_original() -> None:
@@ -813,8 +805,12 @@ def _tampered_cases() -> list[Any]:
     case("n_states-float", "n_states", n_states=2.0)
     case("n_params-str", "n_params", n_params="6")
     wrong_shapes = {
-        "R_x": np.eye(3), "R_theta": np.eye(6), "x_pred": np.zeros(3),
-        "theta_hat": np.zeros(5), "P_x": np.eye(2)[:1], "P_theta": np.ones(6),
+        "R_x": np.eye(3),
+        "R_theta": np.eye(6),
+        "x_pred": np.zeros(3),
+        "theta_hat": np.zeros(5),
+        "P_x": np.eye(2)[:1],
+        "P_theta": np.ones(6),
         "Gamma": np.zeros((6, 2)),
     }
     for key, value in wrong_shapes.items():
@@ -844,8 +840,7 @@ def _tampered_cases() -> list[Any]:
 
 
 @pytest.mark.parametrize(("changes", "field"), _tampered_cases())
-def test_tampered_snapshot_is_refused_naming_the_field(changes: dict[str, Any], field: str
-                                                       ) -> None:
+def test_tampered_snapshot_is_refused_naming_the_field(changes: dict[str, Any], field: str) -> None:
     original = warmed(2, 6)
     snapshot = original.snapshot()
     for key, value in changes.items():
@@ -867,11 +862,6 @@ def test_non_mapping_snapshot_is_refused(data_: Any) -> None:
     assert info.value.field == "<root>"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: from_snapshot lets the TypeError of an unhashable 'variant' (e.g. a "
-    "list) escape instead of raising SnapshotError('variant')",
-)
 def test_tampered_snapshot_with_unhashable_variant() -> None:
     snapshot = warmed().snapshot()
     snapshot["variant"] = ["paper"]
@@ -884,10 +874,11 @@ def test_tampered_snapshot_with_unhashable_variant() -> None:
 
 
 def _mixed_plant(rng: np.random.Generator, n: int, p: int) -> WyNDAObserver:
-    # R_x and R_theta definite: a singular one stalls the observer (see the xfail tests).
+    # R_x and R_theta must be definite (a singular one would stall the observer).
     R_x = random_spd(rng, n, 10.0 ** rng.uniform(-3, 0))
     return WyNDAObserver(
-        n, p,
+        n,
+        p,
         lambda_x=float(rng.choice([1.0, rng.uniform(0.9, 1.0)])),
         lambda_theta=float(rng.choice([1.0, rng.uniform(0.95, 1.0)])),
         P_x0=random_spd(rng, n, 10.0 ** rng.uniform(-1, 1)),
@@ -957,11 +948,17 @@ def bank_versus_single() -> dict[str, Any]:
             worst = max(worst, _max_relative_error(row, state))
             identical = identical and _bit_identical(row, state)
     final_equal = all(
-        _snapshots_equal(bank.get(slot).snapshot(), references[slot].snapshot())
-        for slot in slots
+        _snapshots_equal(bank.get(slot).snapshot(), references[slot].snapshot()) for slot in slots
     )
-    return {"worst": worst, "identical": identical, "rows": rows, "failures": failures,
-            "final_equal": final_equal, "bank": bank, "references": references}
+    return {
+        "worst": worst,
+        "identical": identical,
+        "rows": rows,
+        "failures": failures,
+        "final_equal": final_equal,
+        "bank": bank,
+        "references": references,
+    }
 
 
 def _snapshots_equal(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -972,15 +969,13 @@ def _snapshots_equal(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return True
 
 
-def test_bank_matches_single_plant_steps_within_1e_12(bank_versus_single: dict[str, Any]
-                                                      ) -> None:
+def test_bank_matches_single_plant_steps_within_1e_12(bank_versus_single: dict[str, Any]) -> None:
     assert bank_versus_single["rows"] > 2000
     assert bank_versus_single["failures"] == 0  # the problem is benign: no row may fail
     assert bank_versus_single["worst"] <= 1e-12
 
 
-def test_bank_matches_single_plant_steps_bit_for_bit(bank_versus_single: dict[str, Any]
-                                                     ) -> None:
+def test_bank_matches_single_plant_steps_bit_for_bit(bank_versus_single: dict[str, Any]) -> None:
     # The docstrings promise bit-identity (one shared recursion); record it separately.
     assert bank_versus_single["identical"]
     assert bank_versus_single["final_equal"]
@@ -1007,8 +1002,9 @@ def test_bank_matches_single_plant_across_blocks() -> None:
         assert_same_state(bank.get(int(slot)), plants[int(slot)])
 
 
-def _small_bank(B: int = 6, n: int = 2, p: int = 6, seed: int = 31
-                ) -> tuple[ObserverBank, list[int], dict[int, WyNDAObserver]]:
+def _small_bank(
+    B: int = 6, n: int = 2, p: int = 6, seed: int = 31
+) -> tuple[ObserverBank, list[int], dict[int, WyNDAObserver]]:
     rng = np.random.default_rng(seed)
     bank = ObserverBank(n, p)
     plants = [_mixed_plant(rng, n, p) for _ in range(B)]
@@ -1256,19 +1252,16 @@ def test_bank_bytes_per_plant_accounts_for_the_state() -> None:
 
 
 def test_bank_constructor_validates() -> None:
-    for kwargs, argument in (({"n_states": 0, "n_params": 6}, "n_states"),
-                             ({"n_states": 2, "n_params": True}, "n_params"),
-                             ({"n_states": 2, "n_params": 6, "capacity": 0}, "capacity")):
+    for kwargs, argument in (
+        ({"n_states": 0, "n_params": 6}, "n_states"),
+        ({"n_states": 2, "n_params": True}, "n_params"),
+        ({"n_states": 2, "n_params": 6, "capacity": 0}, "capacity"),
+    ):
         with pytest.raises(InvalidArgumentError) as info:
             ObserverBank(**kwargs)
         assert info.value.argument == argument
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: ObserverBank.set does not check its observer's type (add does): "
-    "set(slot, 'x') raises AttributeError, not InvalidArgumentError('observer')",
-)
 def test_bank_set_refuses_a_non_observer() -> None:
     bank, slots, _ = _small_bank()
     with pytest.raises(InvalidArgumentError) as info:
@@ -1276,11 +1269,6 @@ def test_bank_set_refuses_a_non_observer() -> None:
     assert info.value.argument == "observer"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: get/remove/set accept a bool as a slot (True is slot 1), although "
-    "step() refuses bool slots and check_count says 'bool is not an integer here'",
-)
 def test_bank_refuses_bool_slots_everywhere() -> None:
     bank, slots, _ = _small_bank()
     assert 1 in slots
@@ -1315,8 +1303,17 @@ def test_health_after_a_lorenz_run_with_safeguards(
     Y, Psi, dt = lorenz
     n, p = Psi.shape[1:]
     observer = WyNDAObserver(
-        n, p, 1.0, 0.999, np.eye(n), 1e-3 / dt**2 * np.eye(p), 1e-2 * np.eye(n),
-        1e-1 * np.eye(n), Y[0], np.zeros(p), variant=variant,  # type: ignore[arg-type]
+        n,
+        p,
+        1.0,
+        0.999,
+        np.eye(n),
+        1e-3 / dt**2 * np.eye(p),
+        1e-2 * np.eye(n),
+        1e-1 * np.eye(n),
+        Y[0],
+        np.zeros(p),
+        variant=variant,  # type: ignore[arg-type]
     )
     history = observer.run(Y, Psi)
     report = observer.health()
@@ -1334,8 +1331,17 @@ def test_plain_recursion_reports_lambda_as_forgetting(
     Y, Psi, dt = lorenz
     n, p = Psi.shape[1:]
     observer = WyNDAObserver(
-        n, p, 1.0, 0.999, np.eye(n), 1e-3 / dt**2 * np.eye(p), 1e-2 * np.eye(n),
-        1e-1 * np.eye(n), Y[0], np.zeros(p), safeguards=False,
+        n,
+        p,
+        1.0,
+        0.999,
+        np.eye(n),
+        1e-3 / dt**2 * np.eye(p),
+        1e-2 * np.eye(n),
+        1e-1 * np.eye(n),
+        Y[0],
+        np.zeros(p),
+        safeguards=False,
     )
     history = observer.run(Y[:100], Psi[:100])
     assert (history.forgetting == 0.999).all()
@@ -1370,19 +1376,13 @@ def test_a_cap_below_the_prior_trace_shrinks_P_theta_at_once() -> None:
     assert observer.health().ok
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug (contract/doc): ObserverState.forgetting is documented as 'between "
-    "lambda_theta and 1, or below lambda_theta when the trace cap binds', but a binding cap "
-    "yields 1/inflate = trace_post/cap > 1 (4.0 for P_theta0 = 2*I_10, cap 5); it can never "
-    "be below lambda_theta",
-)
-def test_forgetting_stays_in_its_documented_range_when_the_cap_binds() -> None:
+def test_forgetting_exceeds_one_exactly_when_the_cap_shrinks_p_theta() -> None:
     n, p = 3, 10
     observer = make(n, p, lambda_theta=0.9, P_theta0=2.0 * np.eye(p), P_theta_trace_cap=5.0)
     Y, Psi = data(50, 1, n, p)
     state = observer.step(Y[0], Psi[0])
-    assert state.forgetting <= 1.0
+    assert state.forgetting > 1.0
+    assert np.trace(state.P_theta) == pytest.approx(5.0, rel=1e-12)
 
 
 def test_health_reports_a_cap_violation() -> None:

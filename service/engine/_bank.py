@@ -105,9 +105,9 @@ class ObserverBank:
         return int(self._occupied.sum())
 
     def __contains__(self, slot: object) -> bool:
-        return isinstance(slot, int | np.integer) and 0 <= int(slot) < self.capacity and bool(
-            self._occupied[int(slot)]
-        )
+        if isinstance(slot, bool | np.bool_) or not isinstance(slot, int | np.integer):
+            return False
+        return 0 <= int(slot) < self.capacity and bool(self._occupied[int(slot)])
 
     def __iter__(self) -> Iterator[int]:
         return iter(int(s) for s in np.flatnonzero(self._occupied))
@@ -120,18 +120,20 @@ class ObserverBank:
         self._occupied = np.concatenate([self._occupied, np.zeros(old, dtype=bool)])
         self._free = list(range(new - 1, old - 1, -1)) + self._free
 
-    def add(self, observer: WyNDAObserver) -> int:
-        """Copy `observer` into the bank; returns its slot (stable until removed)."""
+    def _check_observer(self, observer: object) -> WyNDAObserver:
         if not isinstance(observer, WyNDAObserver):
-            raise InvalidArgumentError(
-                "observer", "a WyNDAObserver", type(observer).__name__
-            )
+            raise InvalidArgumentError("observer", "a WyNDAObserver", type(observer).__name__)
         shape = (observer.n_states, observer.n_params)
         if shape != (self.n_states, self.n_params):
             raise InvalidArgumentError(
                 "observer", f"(n_states, n_params) = {(self.n_states, self.n_params)}",
                 f"{shape}",
             )
+        return observer
+
+    def add(self, observer: WyNDAObserver) -> int:
+        """Copy `observer` into the bank; returns its slot (stable until removed)."""
+        observer = self._check_observer(observer)
         if not self._free:
             self._grow()
         slot = self._free.pop()
@@ -161,11 +163,7 @@ class ObserverBank:
     def set(self, slot: int, observer: WyNDAObserver) -> None:
         """Overwrite the plant in `slot` with a copy of `observer` (same shape)."""
         slot = self._check_slot(slot)
-        if (observer.n_states, observer.n_params) != (self.n_states, self.n_params):
-            raise InvalidArgumentError(
-                "observer", f"(n_states, n_params) = {(self.n_states, self.n_params)}",
-                f"{(observer.n_states, observer.n_params)}",
-            )
+        observer = self._check_observer(observer)
         self._states[slot] = observer._state
         self._configs[slot] = observer._cfg
 
@@ -199,10 +197,10 @@ class ObserverBank:
                           Y_arr, Psi_arr, outs, status, self._scratch)
         ok = status == _kernel.STATUS_OK
         errors: dict[int, InvalidArgumentError | NumericalError] = {}
-        for r in np.flatnonzero(~ok):
-            outs[r] = np.nan
-            errors[int(slot_array[r])] = status_error(
-                int(status[r]), Y_arr[r], Psi_arr[r], f"Y[{r}]", f"Psi[{r}]"
+        for row in np.flatnonzero(~ok).tolist():
+            outs[row] = np.nan
+            errors[int(slot_array[row])] = status_error(
+                int(status[row]), Y_arr[row], Psi_arr[row], f"Y[{row}]", f"Psi[{row}]"
             )
         views = {
             name: outs[:, start : start + int(np.prod(shape))].reshape((m, *shape))

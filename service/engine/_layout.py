@@ -117,9 +117,14 @@ def layout(n: int, p: int) -> Layout:
     config_size = c_R_theta + nn
 
     s[0] = 0
-    o = [take(n), take(n), take(p), take(p), take(nn), take(pp), take(np_), take(nn)]
-    o += [take(np_), take(n), take(p), take(1), take(1)]
+    sizes = {
+        "o_x_hat": n, "o_x_pred": n, "o_theta_hat": p, "o_theta_pred": p, "o_P_x": nn,
+        "o_P_theta": pp, "o_Gamma": np_, "o_K_x": nn, "o_K_theta": np_, "o_innovation": n,
+        "o_theta_std": p, "o_nis": 1, "o_forgetting": 1,
+    }
+    outputs = {name: take(size) for name, size in sizes.items()}
     return Layout(
-        n, p, s_x_prior, s_theta, s_P_x, s_P_theta, s_Gamma, s_credit, state_size,
-        c_R_x, c_R_theta, config_size, *o, s[0],
+        n=n, p=p, s_x_prior=s_x_prior, s_theta=s_theta, s_P_x=s_P_x, s_P_theta=s_P_theta,
+        s_Gamma=s_Gamma, s_credit=s_credit, state_size=state_size, c_R_x=c_R_x,
+        c_R_theta=c_R_theta, config_size=config_size, output_size=s[0], **outputs,
     )

@@ -32,7 +32,6 @@ from service.engine._layout import (
     CFG_LAMBDA_THETA,
     CFG_LAMBDA_X,
     CFG_SAFEGUARDS,
-    CFG_SCALARS,
     CFG_TRACE_CAP,
     CFG_VARIANT,
     VARIANT_MATLAB,
@@ -85,8 +84,9 @@ class ObserverState:
         theta_std: σθ = √diag(P_theta), (p,).
         nis: normalised innovation squared eᵀ (Px + Rx + Γ Pθ Γᵀ)⁻¹ e under the observer's own
             covariances (χ²(n)-like only when Rx is the true noise covariance).
-        forgetting: the forgetting factor actually applied to Pθ this step (λθ without
-            safeguards; between λθ and 1, or below λθ when the trace cap binds, with them).
+        forgetting: the factor λ_eff actually applied this step, Pθ ← Pθ_post / λ_eff. Without
+            safeguards it is λθ; with them it lies between λθ (full forgetting) and 1 (no
+            information arrived, no forgetting), and exceeds 1 when the trace cap shrinks Pθ.
     """
 
     x_hat: np.ndarray
@@ -144,7 +144,9 @@ class HealthReport:
         if self.P_theta_asymmetry > 1e-12:
             found.append(f"P_theta asymmetric ({self.P_theta_asymmetry:.3g})")
         if self.P_x_min_eigenvalue <= 0.0:
-            found.append(f"P_x not positive definite (min eigenvalue {self.P_x_min_eigenvalue:.3g})")
+            found.append(
+                f"P_x not positive definite (min eigenvalue {self.P_x_min_eigenvalue:.3g})"
+            )
         tolerance = 1e-12 * max(self.P_theta_max_eigenvalue, 0.0)
         if self.P_theta_min_eigenvalue < -tolerance:
             found.append(
@@ -174,8 +176,9 @@ class WyNDAObserver:
         P_x0: initial state covariance, (n, n), symmetric positive definite.
         P_theta0: initial parameter covariance, (p, p), symmetric positive definite. With
             Ψ = dt·φ (θ in physical units) scale it by 1/dt² to match dt-free settings.
-        R_x: state noise covariance, (n, n), symmetric positive semidefinite.
-        R_theta: parameter pseudo-noise covariance, (n, n) — n, not p: it is added to Γ Pθ Γᵀ.
+        R_x: state noise covariance, (n, n), symmetric positive definite.
+        R_theta: parameter pseudo-noise covariance, (n, n), symmetric positive definite — n,
+            not p: it is added to Γ Pθ Γᵀ.
         x0_hat: the first prior x̂(0|−1), (n,) (usually the first measurement).
         theta0_hat: the first parameter estimate θ̂(0), (p,).
         variant: ``"paper"`` (default, benchmarks.md §1) or ``"matlab"`` (the author's script
@@ -218,13 +221,15 @@ class WyNDAObserver:
         lam_t = check_forgetting(lambda_theta, "lambda_theta")
         Px = check_covariance(P_x0, "P_x0", n, definite=True)
         Pt = check_covariance(P_theta0, "P_theta0", p, definite=True)
-        Rx = check_covariance(R_x, "R_x", n, definite=False)
-        Rt = check_covariance(R_theta, "R_theta", n, definite=False)
+        # Both noise covariances must be definite: Γ(0) = 0 makes Ω = Rθ at the first step, and
+        # a singular direction of Rx drives Kx to I there and collapses Px for good.
+        Rx = check_covariance(R_x, "R_x", n, definite=True)
+        Rt = check_covariance(R_theta, "R_theta", n, definite=True)
         x0 = as_array(x0_hat, "x0_hat", (n,))
         check_finite(x0, "x0_hat")
         th0 = as_array(theta0_hat, "theta0_hat", (p,))
         check_finite(th0, "theta0_hat")
-        if variant not in _VARIANT_CODES:
+        if not isinstance(variant, str) or variant not in _VARIANT_CODES:
             raise InvalidArgumentError("variant", "'paper' or 'matlab'", repr(variant))
         if not isinstance(safeguards, bool):
             raise InvalidArgumentError("safeguards", "True or False", repr(safeguards))
@@ -310,7 +315,8 @@ class WyNDAObserver:
 
     @property
     def theta_std(self) -> np.ndarray:
-        return np.sqrt(np.clip(np.diag(self.P_theta), 0.0, None))
+        std: np.ndarray = np.sqrt(np.clip(np.diag(self.P_theta), 0.0, None))
+        return std
 
     @property
     def P_x(self) -> np.ndarray:
@@ -411,7 +417,8 @@ class WyNDAObserver:
         delta = as_array(delta_x, "delta_x", (self._n,))
         check_finite(delta, "delta_x")
         start = self._layout.s_x_prior
-        updated = self._state[start : start + self._n] + delta
+        with np.errstate(over="ignore", invalid="ignore"):
+            updated = self._state[start : start + self._n] + delta
         check_finite(updated, "x_pred + delta_x")
         self._state[start : start + self._n] = updated
 
@@ -485,7 +492,7 @@ class WyNDAObserver:
             raise SnapshotError(field, f"missing {missing}, unexpected {extra}")
         if data["format"] != SNAPSHOT_FORMAT:
             raise SnapshotError("format", f"expected {SNAPSHOT_FORMAT!r}, got {data['format']!r}")
-        if data["version"] != SNAPSHOT_VERSION:
+        if type(data["version"]) is not int or data["version"] != SNAPSHOT_VERSION:
             raise SnapshotError(
                 "version", f"expected {SNAPSHOT_VERSION}, got {data['version']!r}"
             )

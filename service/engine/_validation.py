@@ -114,7 +114,7 @@ def check_covariance(value: Any, name: str, size: int, *, definite: bool) -> np.
     """A (size, size) symmetric positive definite (or semidefinite) matrix, as float64.
 
     Symmetry is checked to 1e-10 relative to the largest entry; the returned copy is exactly
-    symmetric ((A + Aᵀ)/2), which changes nothing within that tolerance.
+    symmetric (A/2 + Aᵀ/2), which changes nothing within that tolerance.
     """
     matrix = as_array(value, name, (size, size))
     check_finite(matrix, name)
@@ -124,7 +124,7 @@ def check_covariance(value: Any, name: str, size: int, *, definite: bool) -> np.
         raise InvalidArgumentError(
             name, "a symmetric matrix", f"max |A - Aᵀ| = {asymmetry:.3g} (max |A| = {scale:.3g})"
         )
-    symmetric = 0.5 * (matrix + matrix.T)
+    symmetric = 0.5 * matrix + 0.5 * matrix.T  # (A + Aᵀ)/2 would overflow near the float max
     eigenvalues = np.linalg.eigvalsh(symmetric)
     smallest = float(eigenvalues[0])
     if definite and not smallest > 0.0:
