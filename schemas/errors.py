@@ -5,7 +5,8 @@ Every error wynda raises on purpose derives from :class:`WyndaError`, so a calle
 
     WyndaError
     ├── InvalidArgumentError     (also a ValueError) which argument, what was expected, what came
-    │   └── LibraryError         a candidate-function library or its inputs are ill-formed
+    │   ├── LibraryError         a candidate-function library or its inputs are ill-formed
+    │   └── SchemaError          a message breaks the wire contract (schemas.codec, messages)
     └── service.engine errors    NumericalError, SnapshotError (see service/engine/_errors.py)
 
 :class:`InvalidArgumentError` carries ``argument``, ``expected`` and ``received`` as separate
@@ -15,7 +16,7 @@ reads *which* field was wrong, *what* was expected and *what* arrived.
 
 from __future__ import annotations
 
-__all__ = ["InvalidArgumentError", "LibraryError", "WyndaError"]
+__all__ = ["InvalidArgumentError", "LibraryError", "SchemaError", "WyndaError"]
 
 
 class WyndaError(Exception):
@@ -41,3 +42,13 @@ class InvalidArgumentError(WyndaError, ValueError):
 
 class LibraryError(InvalidArgumentError):
     """A candidate-function library spec, or the data given to evaluate it, is ill-formed."""
+
+
+class SchemaError(InvalidArgumentError):
+    """A message does not follow the wire contract: undecodable bytes, a wrong type, a shape
+    that disagrees with the plant's spec, a value out of range or over a limit.
+
+    ``argument`` is the dotted path of the offending field (``"y"``, ``"psi"``,
+    ``"spec.P_theta0"``, ``"<payload>"`` for the bytes themselves). This is the one error the
+    codec raises for anything that came over the network.
+    """

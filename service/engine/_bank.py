@@ -26,7 +26,7 @@ from service.engine import _kernel
 from service.engine._errors import NumericalError
 from service.engine._layout import Layout, layout
 from service.engine._observer import WyNDAObserver, status_error
-from service.engine._validation import as_array, check_count
+from schemas.checks import as_array, check_count
 
 __all__ = ["BankStepResult", "ObserverBank"]
 

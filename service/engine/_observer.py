@@ -39,7 +39,7 @@ from service.engine._layout import (
     Layout,
     layout,
 )
-from service.engine._validation import (
+from schemas.checks import (
     as_array,
     check_count,
     check_covariance,

@@ -1,5 +1,7 @@
-"""Argument checks shared by the observer and the bank. Each raises InvalidArgumentError with
-the argument's name, what was expected and what came; none of them changes anything.
+"""Argument checks for numbers and arrays, shared by the wire contract and the engine.
+
+Each raises InvalidArgumentError with the argument's name, what was expected and what came;
+none of them changes anything.
 
 Shapes are exact: a (1, p) Ψ, a (p,) Ψ or a scalar y is refused, never broadcast (pywynda 0.1.2
 silently broadcasts a (1, p) Ψ to every equation).

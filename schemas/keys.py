@@ -1,0 +1,176 @@
+"""wynda's Zenoh key space: builders and a parser, so that no other module spells a key by hand.
+
+Every key starts with ``wynda/@v1``. The version is a *verbatim* chunk (it begins with ``@``), so
+a Zenoh wildcard such as ``wynda/*/plant/**`` never matches it and a future ``@v2`` service can
+share a router without ever seeing v1 traffic.
+
+======================================  =====================  ==========================
+key                                     who                    primitive
+======================================  =====================  ==========================
+``wynda/@v1/plant/<id>/sample``         device → service       put: Sample or SampleBatch
+``wynda/@v1/plant/<id>/register``       client → service       get with a PlantSpec
+``wynda/@v1/plant/<id>/params``         service → anyone       put: ParamUpdate
+``wynda/@v1/plant/<id>/alert``          service → anyone       put: DriftAlert
+``wynda/@v1/plant/<id>/error``          service → device       put: ErrorReport
+``wynda/@v1/plant/<id>/model``          anyone → service       get: ModelSnapshot
+``wynda/@v1/plant/<id>/control/<verb>`` operator → service     get: ControlReply
+``wynda/@v1/service/<zid>/stats``       anyone → service       get: ServiceStats
+``wynda/@v1/live/service/<zid>``        service                liveliness token
+======================================  =====================  ==========================
+
+A plant id is exactly one key chunk of 1–128 characters from ``[A-Za-z0-9_.-]``: no ``/``,
+no Zenoh wildcard or verbatim characters (``*``, ``$``, ``@``, ``?``, ``#``), nothing that
+needs escaping in any language.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Final
+
+from schemas.errors import InvalidArgumentError
+
+__all__ = [
+    "CONTROL_VERBS",
+    "PLANT_ID_PATTERN",
+    "PREFIX",
+    "KeyKind",
+    "ParsedKey",
+    "PlantTopic",
+    "control_key",
+    "liveliness_key",
+    "parse_key",
+    "plant_key",
+    "plant_wildcard",
+    "service_wildcard",
+    "stats_key",
+    "validate_plant_id",
+]
+
+PREFIX: Final = "wynda/@v1"
+PLANT_ID_PATTERN: Final = re.compile(r"[A-Za-z0-9_.-]{1,128}")
+# A Zenoh id printed as hex (1–32 hex digits, as zenoh-python's str(ZenohId) gives).
+_ZID_PATTERN: Final = re.compile(r"[0-9a-f]{1,32}")
+_PLANT_ID_EXPECTED: Final = "a plant id of 1-128 characters from [A-Za-z0-9_.-]"
+
+
+class PlantTopic(StrEnum):
+    """The last chunk of a per-plant key."""
+
+    SAMPLE = "sample"
+    REGISTER = "register"
+    PARAMS = "params"
+    ALERT = "alert"
+    ERROR = "error"
+    MODEL = "model"
+
+
+CONTROL_VERBS: Final = ("reset", "unregister")
+
+
+class KeyKind(StrEnum):
+    PLANT = "plant"
+    CONTROL = "control"
+    STATS = "stats"
+    LIVELINESS = "liveliness"
+
+
+@dataclass(frozen=True, slots=True)
+class ParsedKey:
+    """What a concrete (wildcard-free) wynda key names."""
+
+    kind: KeyKind
+    plant_id: str | None = None
+    topic: PlantTopic | None = None
+    verb: str | None = None
+    zid: str | None = None
+
+
+def validate_plant_id(plant_id: object) -> str:
+    """Return `plant_id` if it is one valid key chunk, else raise InvalidArgumentError."""
+    if not isinstance(plant_id, str) or PLANT_ID_PATTERN.fullmatch(plant_id) is None:
+        received = repr(plant_id) if len(repr(plant_id)) <= 80 else repr(plant_id)[:77] + "..."
+        raise InvalidArgumentError("plant_id", _PLANT_ID_EXPECTED, received)
+    return plant_id
+
+
+def _validate_zid(zid: object) -> str:
+    if not isinstance(zid, str) or _ZID_PATTERN.fullmatch(zid) is None:
+        raise InvalidArgumentError("zid", "a Zenoh id in lower-case hex", repr(zid)[:80])
+    return zid
+
+
+def _as_topic(topic: PlantTopic | str) -> PlantTopic:
+    try:
+        return PlantTopic(topic)
+    except ValueError:
+        raise InvalidArgumentError(
+            "topic", f"one of {[t.value for t in PlantTopic]}", repr(topic)
+        ) from None
+
+
+def plant_key(plant_id: str, topic: PlantTopic | str) -> str:
+    """``wynda/@v1/plant/<id>/<topic>``."""
+    return f"{PREFIX}/plant/{validate_plant_id(plant_id)}/{_as_topic(topic).value}"
+
+
+def control_key(plant_id: str, verb: str) -> str:
+    """``wynda/@v1/plant/<id>/control/<verb>``."""
+    if verb not in CONTROL_VERBS:
+        raise InvalidArgumentError("verb", f"one of {list(CONTROL_VERBS)}", repr(verb))
+    return f"{PREFIX}/plant/{validate_plant_id(plant_id)}/control/{verb}"
+
+
+def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
+    """A key expression over plants: ``wynda/@v1/plant/<pattern>/<topic>``.
+
+    `pattern` is ``*`` (every plant), a plant id, or one chunk mixing id characters with ``*``
+    (``motor-*``) — never ``**`` or ``/``, so it cannot escape the topic.
+    """
+    if not isinstance(pattern, str) or re.fullmatch(r"[A-Za-z0-9_.*-]{1,128}", pattern) is None \
+            or "**" in pattern:
+        raise InvalidArgumentError(
+            "pattern", "'*', a plant id, or one chunk of id characters and '*'", repr(pattern)
+        )
+    return f"{PREFIX}/plant/{pattern}/{_as_topic(topic).value}"
+
+
+def stats_key(zid: str) -> str:
+    """``wynda/@v1/service/<zid>/stats``."""
+    return f"{PREFIX}/service/{_validate_zid(zid)}/stats"
+
+
+def service_wildcard() -> str:
+    """Every service's stats: ``wynda/@v1/service/*/stats``."""
+    return f"{PREFIX}/service/*/stats"
+
+
+def liveliness_key(zid: str) -> str:
+    """``wynda/@v1/live/service/<zid>`` (a liveliness token)."""
+    return f"{PREFIX}/live/service/{_validate_zid(zid)}"
+
+
+def parse_key(key: str) -> ParsedKey:
+    """Parse a concrete wynda key; InvalidArgumentError("key", …) for anything else."""
+    if not isinstance(key, str) or not key.startswith(PREFIX + "/"):
+        raise InvalidArgumentError("key", f"a key under {PREFIX}/", repr(key)[:120])
+    chunks = key[len(PREFIX) + 1 :].split("/")
+    try:
+        if chunks[0] == "plant" and len(chunks) == 3:
+            return ParsedKey(KeyKind.PLANT, validate_plant_id(chunks[1]), PlantTopic(chunks[2]))
+        if chunks[0] == "plant" and len(chunks) == 4 and chunks[2] == "control":
+            if chunks[3] not in CONTROL_VERBS:
+                raise ValueError(chunks[3])
+            return ParsedKey(KeyKind.CONTROL, validate_plant_id(chunks[1]), verb=chunks[3])
+        if chunks[0] == "service" and len(chunks) == 3 and chunks[2] == "stats":
+            return ParsedKey(KeyKind.STATS, zid=_validate_zid(chunks[1]))
+        if chunks[:2] == ["live", "service"] and len(chunks) == 3:
+            return ParsedKey(KeyKind.LIVELINESS, zid=_validate_zid(chunks[2]))
+    except (ValueError, InvalidArgumentError):
+        pass
+    raise InvalidArgumentError(
+        "key", "a wynda key (see schemas.keys: plant/<id>/<topic>, plant/<id>/control/<verb>, "
+        "service/<zid>/stats, live/service/<zid>)", repr(key)[:120]
+    )
