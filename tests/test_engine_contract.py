@@ -760,7 +760,9 @@ def test_snapshot_restores_bit_identically(
     assert_same_state(original, restored)
     assert restored.variant == variant
     assert restored.safeguards is safeguards
-    Y, Psi = data(15, 200, n, p)
+    # The plain MATLAB recursion diverges on this random data after ~90 further steps (its Pθ
+    # goes indefinite: the failure safeguards exist for), so 60 steps for every configuration.
+    Y, Psi = data(15, 60, n, p)
     for s1, s2 in zip(_trajectory(original, Y, Psi), _trajectory(restored, Y, Psi), strict=True):
         assert_states_equal(s1, s2)
     assert_same_state(original, restored)

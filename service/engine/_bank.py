@@ -24,8 +24,9 @@ import numpy as np
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError
-from service.engine._layout import Layout, layout
+from service.engine._layout import CFG_SAFEGUARDS, Layout, layout
 from service.engine._observer import WyNDAObserver, status_error
+from service.engine._reference import step_plain
 from schemas.checks import as_array, check_count
 
 __all__ = ["BankStepResult", "ObserverBank"]
@@ -193,8 +194,24 @@ class ObserverBank:
         Psi_arr = as_array(Psi, "Psi", (m, n, p))
         outs = np.empty((m, lay.output_size))
         status = np.empty(m, dtype=np.int64)
-        _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slot_array,
-                          Y_arr, Psi_arr, outs, status, self._scratch)
+        # The plain recursion (safeguards off) goes through the numpy reference, row by row,
+        # exactly as WyNDAObserver.step does; the safeguarded rows go through the kernel.
+        plain = self._configs[slot_array, CFG_SAFEGUARDS] == 0.0
+        if plain.any():
+            guarded = np.flatnonzero(~plain)
+            sub_status = np.empty(guarded.shape[0], dtype=np.int64)
+            sub_outs = np.empty((guarded.shape[0], lay.output_size))
+            _kernel.step_bank(n, p, self._offsets, self._states, self._configs,
+                              slot_array[guarded], Y_arr[guarded], Psi_arr[guarded], sub_outs,
+                              sub_status, self._scratch)
+            outs[guarded], status[guarded] = sub_outs, sub_status
+            for row in np.flatnonzero(plain).tolist():
+                slot = int(slot_array[row])
+                status[row] = step_plain(lay, self._states[slot], self._configs[slot],
+                                         Y_arr[row], Psi_arr[row], outs[row])
+        else:
+            _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slot_array,
+                              Y_arr, Psi_arr, outs, status, self._scratch)
         ok = status == _kernel.STATUS_OK
         errors: dict[int, InvalidArgumentError | NumericalError] = {}
         for row in np.flatnonzero(~ok).tolist():

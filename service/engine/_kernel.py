@@ -138,8 +138,7 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
     tOm = tS + nn
     tM = tOm + nn
     tGP = tM + nn
-    tPGt = tGP + np_
-    tGp = tPGt + np_
+    tGp = tGP + np_
     tGpP = tGp + np_
     tv = tGpP + np_  # n: solve vector
     tr = tv + n  # n: MATLAB posterior residual
@@ -184,28 +183,10 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
                 for b in range(lanes):
                     T[r, b] += X[g, b] * X[q, b]
 
-    safe_all = True
-    for b in range(lanes):
-        if C[4, b] == 0.0:
-            safe_all = False
-    if not safe_all:
-        # The plain recursion does not assume Pθ symmetric: Pθ Γᵀ is its own product.
-        for i in range(p):
-            for j in range(n):
-                r = tPGt + i * n + j
-                for b in range(lanes):
-                    T[r, b] = 0.0
-                for k in range(p):
-                    q = sPt + i * p + k
-                    g = sG + j * p + k
-                    for b in range(lanes):
-                        T[r, b] += X[q, b] * X[g, b]
-
-    # Ω = Γ Pθ Γᵀ + Rθ, stored transposed for the row solves of Kθ Ω = Pθ Γᵀ;
-    # M = Px + Rx + Γ Pθ Γᵀ, the innovation covariance for the NIS.
+    # Ω = Γ Pθ Γᵀ + Rθ and M = Px + Rx + Γ Pθ Γᵀ (the innovation covariance, for the NIS).
     for i in range(n):
         for j in range(n):
-            r = tOm + j * n + i
+            r = tOm + i * n + j
             for b in range(lanes):
                 T[r, b] = 0.0
             for k in range(p):
@@ -217,15 +198,14 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
             for b in range(lanes):
                 T[mr, b] = T[r, b] + X[sPx + i * n + j, b] + C[cRx + i * n + j, b]
                 T[r, b] += C[cRt + i * n + j, b]
+    # Kθ = (Ω⁻¹ Γ Pθ)ᵀ: column c of Γ Pθ solved by Ω gives row c of Kθ. (= Pθ Γᵀ Ω⁻¹ for a
+    # symmetric Pθ; for the plain recursion's drifting asymmetric Pθ this is the form pywynda
+    # 0.1.2 computes, which parity with it requires.)
     _lu_factor(T, tOm, n, lanes, st, STATUS_SINGULAR_OMEGA)
     for i in range(p):
         for j in range(n):
-            # With safeguards Pθ is exactly symmetric, so (Γ Pθ)ᵀ = Pθ Γᵀ bit for bit.
             for b in range(lanes):
-                if C[4, b] != 0.0:
-                    T[tv + j, b] = T[tGP + j * p + i, b]
-                else:
-                    T[tv + j, b] = T[tPGt + i * n + j, b]
+                T[tv + j, b] = T[tGP + j * p + i, b]
         _lu_solve(T, tOm, n, T, tv, lanes)
         for j in range(n):
             for b in range(lanes):
@@ -483,8 +463,7 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
     tOm = tS + nn
     tM = tOm + nn
     tGP = tM + nn
-    tPGt = tGP + np_
-    tGp = tPGt + np_
+    tGp = tGP + np_
     tGpP = tGp + np_
     tv = tGpP + np_
     tr = tv + n
@@ -523,19 +502,9 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
             src = X[sPt + k * p : sPt + k * p + p]
             for j in range(p):
                 dst[j] += g * src[j]
-    if not safe:
-        for i in range(n * p):
-            T[tPGt + i] = 0.0
-        for i in range(p):
-            dst = T[tPGt + i * n : tPGt + i * n + n]
-            for k in range(p):
-                q = X[sPt + i * p + k]
-                for j in range(n):
-                    dst[j] += q * X[sG + j * p + k]
-
     T[tOm : tOm + nn] = 0.0
     for i in range(n):
-        dst = T[tOm + i : tOm + nn : n]  # column i of the transposed Ω
+        dst = T[tOm + i * n : tOm + i * n + n]  # row i of Ω
         for k in range(p):
             a = T[tGP + i * p + k]
             src = X[sG + k : sG + np_ : p]  # column k of Γ
@@ -543,18 +512,15 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
                 dst[j] += a * src[j]
     for i in range(n):
         for j in range(n):
-            r = tOm + j * n + i
+            r = tOm + i * n + j
             T[tM + i * n + j] = T[r] + X[sPx + i * n + j] + C[cRx + i * n + j]
             T[r] += C[cRt + i * n + j]
     if not _lu_factor_1(T, tOm, n) and status == STATUS_OK:
         status = STATUS_SINGULAR_OMEGA
-    # Kθ = Pθ Γᵀ Ω⁻¹ for all p rows at once: the n × p right-hand side V = (Pθ Γᵀ)ᵀ is
-    # solved column by column in one sweep of row operations (the same arithmetic as p
-    # separate solves, vectorised along p). V lives in the GpP scratch, unused until later.
-    for j in range(n):
-        dst = T[tGpP + j * p : tGpP + j * p + p]
-        for i in range(p):
-            dst[i] = T[tGP + j * p + i] if safe else T[tPGt + i * n + j]
+    # Kθ = (Ω⁻¹ Γ Pθ)ᵀ for all p columns at once, in one sweep of row operations (the same
+    # arithmetic as p separate solves, vectorised along p). The right-hand side lives in the
+    # GpP scratch, which is not needed until later.
+    T[tGpP : tGpP + np_] = T[tGP : tGP + np_]
     for i in range(n):
         dst = T[tGpP + i * p : tGpP + i * p + p]
         for j in range(i):
@@ -729,7 +695,7 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
 
 def scratch_rows(n: int, p: int) -> int:
     """Rows of scratch `_step_block` needs for (n, p)."""
-    return 3 * n * n + 4 * n * p + 2 * n + p + 5
+    return 3 * n * n + 3 * n * p + 2 * n + p + 5
 
 
 @nb.njit(**_JIT)

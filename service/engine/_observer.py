@@ -28,6 +28,7 @@ import numpy as np
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError, SnapshotError
+from service.engine._reference import step_plain
 from service.engine._layout import (
     CFG_LAMBDA_THETA,
     CFG_LAMBDA_X,
@@ -352,9 +353,12 @@ class WyNDAObserver:
         y = as_array(y, "y", (n,))
         Psi = as_array(Psi, "Psi", (n, p))
         out = np.empty(lay.output_size)
-        status = _kernel.step_one(
-            n, p, self._offsets, self._state, self._cfg, y, Psi, out, self._scratch
-        )
+        if self._cfg[CFG_SAFEGUARDS]:
+            status = _kernel.step_one(
+                n, p, self._offsets, self._state, self._cfg, y, Psi, out, self._scratch
+            )
+        else:
+            status = step_plain(lay, self._state, self._cfg, y, Psi, out)
         if status != _kernel.STATUS_OK:
             raise status_error(status, y, Psi, "y", "Psi")
         return ObserverState(
@@ -395,18 +399,40 @@ class WyNDAObserver:
             forgetting=np.empty(N),
         )
         saved = self._state.copy()
-        status, index = _kernel.run_sequence(
-            n, p, self._offsets, self._state, self._cfg, Y_arr, Psi_arr,
-            np.empty(self._layout.output_size), self._scratch, history.x_hat, history.theta_hat,
-            history.x_pred, history.K_x, history.K_theta, history.innovations,
-            history.theta_std, history.nis, history.forgetting,
-        )
+        if self._cfg[CFG_SAFEGUARDS]:
+            status, index = _kernel.run_sequence(
+                n, p, self._offsets, self._state, self._cfg, Y_arr, Psi_arr,
+                np.empty(self._layout.output_size), self._scratch, history.x_hat,
+                history.theta_hat, history.x_pred, history.K_x, history.K_theta,
+                history.innovations, history.theta_std, history.nis, history.forgetting,
+            )
+        else:
+            status, index = self._run_plain(Y_arr, Psi_arr, history)
         if status != _kernel.STATUS_OK:
             self._state[:] = saved
             reason, message = _NUMERICAL_REASONS[status]
             raise NumericalError(reason, message, index=int(index))
         history.theta_pred[:] = history.theta_hat
         return history
+
+    def _run_plain(self, Y: np.ndarray, Psi: np.ndarray, history: ObserverHistory
+                   ) -> tuple[int, int]:
+        lay, n, p = self._layout, self._n, self._p
+        out = np.empty(lay.output_size)
+        for k in range(Y.shape[0]):
+            status = step_plain(lay, self._state, self._cfg, Y[k], Psi[k], out)
+            if status != _kernel.STATUS_OK:
+                return status, k
+            history.x_hat[k] = out[lay.o_x_hat : lay.o_x_hat + n]
+            history.theta_hat[k] = out[lay.o_theta_hat : lay.o_theta_hat + p]
+            history.x_pred[k] = out[lay.o_x_pred : lay.o_x_pred + n]
+            history.K_x[k] = out[lay.o_K_x : lay.o_K_x + n * n].reshape(n, n)
+            history.K_theta[k] = out[lay.o_K_theta : lay.o_K_theta + p * n].reshape(p, n)
+            history.innovations[k] = out[lay.o_innovation : lay.o_innovation + n]
+            history.theta_std[k] = out[lay.o_theta_std : lay.o_theta_std + p]
+            history.nis[k] = out[lay.o_nis]
+            history.forgetting[k] = out[lay.o_forgetting]
+        return _kernel.STATUS_OK, Y.shape[0]
 
     def inject_feedforward(self, delta_x: np.ndarray) -> None:
         """Add a known increment to the next prior: x̂(k+1|k) ← x̂(k+1|k) + δx.
