@@ -4,14 +4,36 @@ Importable without Zenoh. The candidate-function library lives here because Ψ m
 identically by a device that sends it and by the service that builds it from y and u.
 """
 
+from schemas.codec import (
+    FastBatch,
+    FastSample,
+    SampleLayout,
+    decode,
+    decode_batch_fast,
+    decode_sample_fast,
+    decode_samples_fast,
+    encode,
+    encoding_for,
+    format_of,
+)
 from schemas.errors import InvalidArgumentError, LibraryError, WyndaError
 from schemas.library import CandidateLibrary, default_names, polynomial_terms
 
 __all__ = [
     "CandidateLibrary",
+    "FastBatch",
+    "FastSample",
     "InvalidArgumentError",
     "LibraryError",
+    "SampleLayout",
     "WyndaError",
+    "decode",
+    "decode_batch_fast",
+    "decode_sample_fast",
+    "decode_samples_fast",
     "default_names",
+    "encode",
+    "encoding_for",
+    "format_of",
     "polynomial_terms",
 ]

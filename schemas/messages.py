@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, Self
 import numpy as np
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     PlainSerializer,
@@ -115,11 +116,41 @@ PlantId = Annotated[
     str, Field(pattern=f"^{PLANT_ID_PATTERN.pattern}$", max_length=limits.MAX_PLANT_ID_LENGTH)
 ]
 Text = Annotated[str, Field(max_length=limits.MAX_STRING)]
-Seq = Annotated[int, Field(ge=0, le=2**63 - 1)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Forgetting = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]
-PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-Covariance = Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | Matrix
+
+
+def _integer(value: Any) -> Any:
+    """Wire integers are integers: refuse bool, float and str before pydantic's lax mode
+    would coerce them (True → 1, 3.0 → 3, "3" → 3). The codec's fast path applies the same rule."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"expected an integer, got {type(value).__name__}")
+    return int(value)
+
+
+def _real(value: Any) -> Any:
+    """Wire numbers are numbers: refuse bool and str (lax mode coerces True and "1.5")."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"expected a number, got {type(value).__name__}")
+    return value
+
+
+Seq = Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False), BeforeValidator(_real)]
+Forgetting = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False), BeforeValidator(_real)]
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False), BeforeValidator(_real)]
+Covariance = PositiveFloat | Matrix
+Flag = Annotated[bool, Field(strict=True)]  # true/false only: lax mode would take "yes" and 1
+
+_int = BeforeValidator(_integer)
+_num = BeforeValidator(_real)
+NStates = Annotated[int, Field(ge=1, le=limits.MAX_STATES), _int]
+NParams = Annotated[int, Field(ge=1, le=limits.MAX_PARAMS), _int]
+NInputs = Annotated[int, Field(ge=0, le=limits.MAX_INPUTS), _int]
+ParamIndex = Annotated[int, Field(ge=0, lt=limits.MAX_PARAMS), _int]
+SampleCount = Annotated[int, Field(ge=0, le=10_000_000), _int]
+PublishEvery = Annotated[int, Field(ge=1, le=1_000_000), _int]
+RateHz = Annotated[float, Field(gt=0.0, le=10_000.0, allow_inf_nan=False), _num]
+Threshold = Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False), _num]
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False), _num]
 
 
 class Message(BaseModel):
@@ -128,7 +159,9 @@ class Message(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    v: Literal[1] = Field(default=1, description="schema version")
+    v: Annotated[Literal[1], BeforeValidator(_integer)] = Field(
+        default=1, description="schema version"
+    )
 
 
 # --- the plant's configuration -------------------------------------------------------------------
@@ -139,8 +172,8 @@ class PublishSettings(BaseModel):
     `max_rate_hz` times a second (None: no rate limit)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
-    every: Annotated[int, Field(ge=1, le=1_000_000)] = 10
-    max_rate_hz: Annotated[float, Field(gt=0.0, le=10_000.0)] | None = 20.0
+    every: PublishEvery = 10
+    max_rate_hz: RateHz | None = 20.0
 
 
 class DriftSettings(BaseModel):
@@ -148,11 +181,11 @@ class DriftSettings(BaseModel):
     cool-down in samples, and the action taken on an alarm."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
-    enabled: bool = True
+    enabled: Flag = True
     detector: Literal["cusum", "page_hinkley", "glr"] = "cusum"
-    threshold: Annotated[float, Field(gt=0.0, le=1e6)] = 8.0
-    warmup: Annotated[int, Field(ge=0, le=10_000_000)] = 1000
-    cooldown: Annotated[int, Field(ge=0, le=10_000_000)] = 1000
+    threshold: Threshold = 8.0
+    warmup: SampleCount = 1000
+    cooldown: SampleCount = 1000
     action: Literal["alert", "inflate", "lower_lambda"] = "alert"
 
 
@@ -167,9 +200,9 @@ class PlantSpec(Message):
     x0 = the first measurement.
     """
 
-    n_states: Annotated[int, Field(ge=1, le=limits.MAX_STATES)] | None = None
-    n_params: Annotated[int, Field(ge=1, le=limits.MAX_PARAMS)] | None = None
-    n_inputs: Annotated[int, Field(ge=0, le=limits.MAX_INPUTS)] | None = None
+    n_states: NStates | None = None
+    n_params: NParams | None = None
+    n_inputs: NInputs | None = None
     library: CandidateLibrary | None = None
     dt: PositiveFloat
     lambda_x: Forgetting = 0.995
@@ -181,12 +214,32 @@ class PlantSpec(Message):
     x0: Vector | None = Field(default=None, description="default: the first measurement")
     theta0: Vector | None = Field(default=None, description="default: zeros")
     variant: Literal["paper", "matlab"] = "paper"
-    safeguards: bool = True
+    safeguards: Flag = True
     P_theta_trace_cap: PositiveFloat | None = Field(
         default=None, description="bound on trace(Pθ); default trace(Pθ0)"
     )
     publish: PublishSettings = PublishSettings()
     drift: DriftSettings = DriftSettings()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _library_size(cls, data: Any) -> Any:
+        """Refuse an oversized library before its terms are parsed and compiled: counting is
+        cheap, parsing 10⁵ terms of a hostile spec would take seconds."""
+        library = data.get("library") if isinstance(data, dict) else None
+        equations = library.get("equations") if isinstance(library, dict) else None
+        if isinstance(equations, list | tuple):
+            sizes = [len(eq) if isinstance(eq, list | tuple) else 0 for eq in equations]
+            if len(sizes) > limits.MAX_STATES or sum(sizes) > limits.MAX_PARAMS or max(
+                sizes, default=0
+            ) > limits.MAX_TERMS_PER_EQUATION:
+                raise ValueError(
+                    f"library: expected at most {limits.MAX_STATES} equations of at most "
+                    f"{limits.MAX_TERMS_PER_EQUATION} terms and {limits.MAX_PARAMS} terms in "
+                    f"all, got {len(sizes)} equations of {max(sizes)} terms at most, "
+                    f"{sum(sizes)} in all"
+                )
+        return data
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -353,7 +406,7 @@ class ParamUpdate(Message):
     theta_std: Vector
     x_hat: Vector
     innovation: Vector
-    nis: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    nis: NonNegative
 
 
 class TermChange(BaseModel):
@@ -361,7 +414,7 @@ class TermChange(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     term: Text = Field(description="qualified name, e.g. \"x2':x1\" (equation : term)")
-    index: Annotated[int, Field(ge=0, lt=limits.MAX_PARAMS)]
+    index: ParamIndex
     before: FiniteFloat
     now: FiniteFloat
     delta_sigma: FiniteFloat = Field(description="(now − before) / σθ")
@@ -385,12 +438,12 @@ class DriftAlert(Message):
     theta_now: Vector
     changes: Annotated[list[TermChange], Field(max_length=limits.MAX_PARAMS)] = []
     action: Text
-    cleared: bool = False
+    cleared: Flag = False
 
 
 class HealthSummary(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-    ok: bool
+    ok: Flag
     problems: Annotated[list[Text], Field(max_length=64)] = []
 
 
@@ -466,7 +519,7 @@ class ServiceStats(Message):
     """Counters of one service instance (…/service/<zid>/stats)."""
 
     zid: Text
-    uptime_s: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    uptime_s: NonNegative
     plants: Seq
     samples_received: Seq
     samples_applied: Seq

@@ -21,13 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError
 from service.engine._layout import CFG_SAFEGUARDS, Layout, layout
 from service.engine._observer import WyNDAObserver, status_error
 from service.engine._reference import step_plain
-from schemas.checks import as_array, check_count
 
 __all__ = ["BankStepResult", "ObserverBank"]
 

@@ -1,16 +1,17 @@
-"""The compiled WyNDA recursion, written once for a block of plants stepped side by side.
+"""The compiled WyNDA recursion with safeguards (the default mode), for one plant or a block.
 
 Pure numerics: float64 arrays in, float64 arrays out, no Python objects, clocks or I/O. Every
-entry point here is called from `_observer.py` / `_bank.py`, which validate shapes and types
-first; this module trusts shapes and checks only what is cheap to check in the loop itself
-(finite inputs, solvable systems, finite results) and reports it as a status code.
+entry point is called from `_observer.py` / `_bank.py`, which validate shapes and types first;
+this module checks only what is cheap to check in the loop itself (finite inputs, solvable
+systems, finite results) and reports it as a STATUS_* code. The plain recursion
+(``safeguards=False``) is evaluated by `_reference.py` instead, through numpy, for parity.
 
 The recursion (Hasan 2024, MethodsX 12:102625, "paper form"; benchmarks.md §1), per sample,
 with priors x̂⁻, θ̂⁻, Px, Pθ, Γ::
 
     Kx  = Px (Px + Rx)⁻¹
     Ω   = Γ Pθ Γᵀ + Rθ
-    Kθ  = Pθ Γᵀ Ω⁻¹
+    Kθ  = Pθ Γᵀ Ω⁻¹  = (Ω⁻¹ Γ Pθ)ᵀ       (Pθ and Ω symmetric)
     Γ⁺  = (I − Kx) Γ
     e   = y − x̂⁻
     x̂   = x̂⁻ + Kx e + Γ⁺ Kθ e
@@ -20,25 +21,9 @@ with priors x̂⁻, θ̂⁻, Px, Pθ, Γ::
     Pθ  ← λθ⁻¹ (Pθ − Kθ (Γ Pθ))           (MATLAB form: Γ⁺ in place of Γ)
     Γ   ← Γ⁺ − Ψ
 
-The Pθ update is written as Pθ − Kθ (Γ Pθ): O(n p²) instead of the O(p³) of (I − KθΓ) Pθ.
+Pθ − Kθ (Γ Pθ) costs O(n p²) instead of the O(p³) of (I − KθΓ) Pθ, and reuses Γ Pθ.
 
-Layout: the kernel gathers up to BLOCK plants into "structure of arrays" form — every scalar of
-the recursion becomes a row of BLOCK lanes, one lane per plant — so each operation is a long,
-branch-free loop over plants that the compiler vectorises. (A loop over one plant's tiny n × p
-matrices is dominated by loop and branch overhead: 1 µs per (2, 6) plant against 0.2 µs here.)
-A single observer is a block of one plant through the very same code, which is why a bank step
-equals the single-plant step bit for bit. No fastmath: per-plant arithmetic follows IEEE order.
-
-The small n × n systems are solved by LU *without* pivoting. The three matrices factored
-(Px + Rx, Γ Pθ Γᵀ + Rθ, Px + Rx + Γ Pθ Γᵀ) are symmetric positive definite whenever the observer
-is healthy, and elimination without pivoting is stable for those; a pivot that is not > 0
-therefore means the matrix has lost definiteness, and the step is refused.
-
-A step either commits completely or not at all: outputs are computed into the output row, and
-the plant's state row is overwritten only when every output is finite. That is what keeps one
-NaN (or one overflow) from poisoning a plant forever.
-
-Safeguards (cfg[CFG_SAFEGUARDS] = 1) add, after the measurement update:
+Safeguards, after the measurement update:
 
 * symmetrisation of Px and Pθ — without it the asymmetry of Pθ grows like λθ⁻ᵏ and θ̂ diverges
   after ~26 forgetting time constants even under good excitation (measured on pywynda 0.1.2);
@@ -53,6 +38,23 @@ Safeguards (cfg[CFG_SAFEGUARDS] = 1) add, after the measurement update:
 * a trace cap — trace(Pθ) ≤ cap after forgetting (the cap defaults to trace(Pθ0), "never more
   uncertain than the prior"), as in the bounded/constant-trace algorithms (Goodwin & Sin 1984).
   The cap bounds what partial excitation could still wind up in the unexcited subspace.
+
+Two kernels, one arithmetic. `_step_block` steps a block of up to BLOCK plants in "structure of
+arrays" form — every scalar of the recursion is a row of lanes, one lane per plant — so each
+operation is a long loop over plants that the compiler vectorises (a loop over one plant's tiny
+n × p matrices is dominated by loop overhead: 1 µs per (2, 6) plant against 0.2 µs here).
+`_step_plant` steps one plant with loops along its own rows, which is what a large p needs.
+Both compute every output element with the same operations in the same order (IEEE, no
+fastmath, no FMA contraction), so a bank step equals the single-plant step bit for bit.
+
+The small n × n systems are solved by LU *without* pivoting. The matrices factored (Px + Rx,
+Γ Pθ Γᵀ + Rθ, Px + Rx + Γ Pθ Γᵀ) are symmetric positive definite whenever the observer is
+healthy, and elimination without pivoting is stable for those; a pivot that is not > 0 means
+the matrix has lost definiteness, and the step is refused.
+
+A step commits completely or not at all: outputs are computed into the output row, and the
+plant's state row is overwritten only when every output is finite. That is what keeps one NaN
+(or one overflow) from poisoning a plant forever.
 """
 
 from __future__ import annotations
@@ -70,10 +72,11 @@ STATUS_NOT_FINITE_RESULT = 6
 
 BLOCK = 64  # plants per block: the block's working set stays in L1/L2 for (n, p) ≲ (3, 30)
 
-_JIT = {"cache": True, "error_model": "numpy", "nogil": True}
+# Cached on disk next to this module, so only the first process pays the compile (~15 s).
+_jit = nb.njit(cache=True, error_model="numpy", nogil=True)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _lu_factor(A: np.ndarray, base: int, m: int, lanes: int, status: np.ndarray,
                code: int) -> None:  # pragma: no cover - compiled
     """In place, per lane: A[base + i*m + j, lane] ← the L\\U factors (Doolittle, no pivoting).
@@ -97,7 +100,7 @@ def _lu_factor(A: np.ndarray, base: int, m: int, lanes: int, status: np.ndarray,
                     A[ij, b] -= A[ik, b] * A[kj, b]
 
 
-@nb.njit(**_JIT)
+@_jit
 def _lu_solve(A: np.ndarray, base: int, m: int, v: np.ndarray, vbase: int,
               lanes: int) -> None:  # pragma: no cover - compiled
     """Per lane, solve (L U) z = v[vbase : vbase + m] in place."""
@@ -116,7 +119,7 @@ def _lu_solve(A: np.ndarray, base: int, m: int, v: np.ndarray, vbase: int,
             v[vbase + i, b] = v[vbase + i, b] / A[ii, b]
 
 
-@nb.njit(**_JIT)
+@_jit
 def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on purpose
     n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, Yb: np.ndarray,
     Pb: np.ndarray, O: np.ndarray, T: np.ndarray, st: np.ndarray, lanes: int,
@@ -291,10 +294,9 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
     for i in range(n):
         for j in range(i + 1, n):
             for b in range(lanes):
-                if C[4, b] != 0.0:
-                    a = 0.5 * (O[oPx + i * n + j, b] + O[oPx + j * n + i, b])
-                    O[oPx + i * n + j, b] = a
-                    O[oPx + j * n + i, b] = a
+                a = 0.5 * (O[oPx + i * n + j, b] + O[oPx + j * n + i, b])
+                O[oPx + i * n + j, b] = a
+                O[oPx + j * n + i, b] = a
 
     # Pθ − Kθ (Γ Pθ)   [MATLAB form: Γ⁺ Pθ]
     matlab_any = False
@@ -335,30 +337,25 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
         for b in range(lanes):
             T[t_trace_post, b] += O[oPt + i * p + i, b]
 
-    # Forgetting. Plain: ÷ λθ. Safeguards: information-budgeted forgetting and the trace cap.
+    # Information-budgeted forgetting and the trace cap (module docstring).
     for b in range(lanes):
         lam_t = C[1, b]
-        if C[4, b] != 0.0:
-            credit = X[scr, b]
-            if T[t_trace_prior, b] > 0.0 and T[t_trace_removed, b] > 0.0:
-                credit += T[t_trace_removed, b] / T[t_trace_prior, b]
-            credit = min(credit, 1.0)
-            want = 1.0 - lam_t
-            gate = 1.0
-            if want > 0.0:
-                gate = min(1.0, credit / want)
-                credit -= gate * want
-            inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
-            trace_post = T[t_trace_post, b]
-            if trace_post > 0.0 and trace_post * inflate > C[2, b]:
-                inflate = C[2, b] / trace_post
-            T[t_inflate, b] = inflate
-            T[t_credit, b] = max(credit, 0.0)
-            O[ofg, b] = 1.0 / inflate
-        else:
-            T[t_inflate, b] = 1.0 / lam_t
-            T[t_credit, b] = X[scr, b]
-            O[ofg, b] = lam_t
+        credit = X[scr, b]
+        if T[t_trace_prior, b] > 0.0 and T[t_trace_removed, b] > 0.0:
+            credit += T[t_trace_removed, b] / T[t_trace_prior, b]
+        credit = min(credit, 1.0)
+        want = 1.0 - lam_t
+        gate = 1.0
+        if want > 0.0:
+            gate = min(1.0, credit / want)
+            credit -= gate * want
+        inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
+        trace_post = T[t_trace_post, b]
+        if trace_post > 0.0 and trace_post * inflate > C[2, b]:
+            inflate = C[2, b] / trace_post
+        T[t_inflate, b] = inflate
+        T[t_credit, b] = max(credit, 0.0)
+        O[ofg, b] = 1.0 / inflate
     for i in range(p):
         for b in range(lanes):
             O[oPt + i * p + i, b] *= T[t_inflate, b]
@@ -366,13 +363,9 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
             u = oPt + i * p + j
             w = oPt + j * p + i
             for b in range(lanes):
-                if C[4, b] != 0.0:
-                    a = 0.5 * (O[u, b] + O[w, b]) * T[t_inflate, b]
-                    O[u, b] = a
-                    O[w, b] = a
-                else:
-                    O[u, b] *= T[t_inflate, b]
-                    O[w, b] *= T[t_inflate, b]
+                a = 0.5 * (O[u, b] + O[w, b]) * T[t_inflate, b]
+                O[u, b] = a
+                O[w, b] = a
     for i in range(p):
         for b in range(lanes):
             d = O[oPt + i * p + i, b]
@@ -410,7 +403,7 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
             X[scr, b] = T[t_credit, b]
 
 
-@nb.njit(**_JIT)
+@_jit
 def _lu_factor_1(A: np.ndarray, base: int, m: int) -> bool:  # pragma: no cover - compiled
     """`_lu_factor` for one plant: same operations in the same order; False on a bad pivot."""
     ok = True
@@ -427,7 +420,7 @@ def _lu_factor_1(A: np.ndarray, base: int, m: int) -> bool:  # pragma: no cover 
     return ok
 
 
-@nb.njit(**_JIT)
+@_jit
 def _lu_solve_1(A: np.ndarray, base: int, m: int, v: np.ndarray,
                 vbase: int) -> None:  # pragma: no cover - compiled
     """`_lu_solve` for one plant."""
@@ -440,7 +433,7 @@ def _lu_solve_1(A: np.ndarray, base: int, m: int, v: np.ndarray,
         v[vbase + i] = v[vbase + i] / A[base + i * m + i]
 
 
-@nb.njit(**_JIT)
+@_jit
 def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by statement
     n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, y: np.ndarray,
     Psi: np.ndarray, O: np.ndarray, T: np.ndarray,
@@ -698,7 +691,7 @@ def scratch_rows(n: int, p: int) -> int:
     return 3 * n * n + 3 * n * p + 2 * n + p + 5
 
 
-@nb.njit(**_JIT)
+@_jit
 def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width: int):  # type: ignore[no-untyped-def]  # noqa: E501  # pragma: no cover
     """SoA buffers for blocks of `width` plants: X, C, O, Yb, Pb, T, st."""
     return (
@@ -708,7 +701,7 @@ def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width:
     )
 
 
-@nb.njit(**_JIT)
+@_jit
 def _step_rows(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
     Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, X: np.ndarray,
@@ -744,7 +737,7 @@ def _step_rows(  # pragma: no cover - compiled
                     states[s, k] = X[k, b]
 
 
-@nb.njit(**_JIT)
+@_jit
 def step_bank(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
     Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
@@ -757,7 +750,7 @@ def step_bank(  # pragma: no cover - compiled
     _step_rows(n, p, off, states, cfgs, slots, Y, Psi, outs, status, X, C, O, Yb, Pb, T, st)
 
 
-@nb.njit(**_JIT)
+@_jit
 def step_one(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
     y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int,
@@ -766,7 +759,7 @@ def step_one(  # pragma: no cover - compiled
     return _step_plant(n, p, off, state, cfg, y, Psi, out, np.empty(n_scratch))
 
 
-@nb.njit(**_JIT)
+@_jit
 def run_sequence(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
     Y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int, x_hat: np.ndarray,

@@ -25,10 +25,17 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
+from schemas.checks import (
+    as_array,
+    check_count,
+    check_covariance,
+    check_finite,
+    check_forgetting,
+    check_positive,
+)
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError, SnapshotError
-from service.engine._reference import step_plain
 from service.engine._layout import (
     CFG_LAMBDA_THETA,
     CFG_LAMBDA_X,
@@ -40,14 +47,7 @@ from service.engine._layout import (
     Layout,
     layout,
 )
-from schemas.checks import (
-    as_array,
-    check_count,
-    check_covariance,
-    check_finite,
-    check_forgetting,
-    check_positive,
-)
+from service.engine._reference import step_plain
 
 __all__ = ["HealthReport", "ObserverHistory", "ObserverState", "Variant", "WyNDAObserver"]
 
