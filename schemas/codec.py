@@ -792,6 +792,43 @@ class FastBatch(NamedTuple):
         return int(self.seq.shape[0])
 
 
+class _Canonical(NamedTuple):
+    """The exact bytes our own encoder writes around a Sample's arrays, for one (n, m, p)."""
+
+    y: bytes
+    u: bytes
+    psi: bytes
+
+
+_CANONICAL: dict[tuple[int, int, int], _Canonical] = {}
+_CANONICAL_PREFIX: Final = b"\x86\xa1v\x01\xa3seq"  # a 6-entry map, "v": 1, "seq"
+_CANONICAL_T: Final = b"\xa1t\xcb"  # "t": float64
+_U_NIL: Final = b"\xa1u\xc0"
+_PSI_NIL: Final = b"\xa3psi\xc0"
+_BE_DOUBLE: Final = struct.Struct(">d")
+_UINT_SIZES: Final = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
+
+
+def _ext_header(shape: tuple[int, ...]) -> bytes:
+    count = int(np.prod(shape))
+    packed: bytes = msgpack.packb(msgpack.ExtType(EXT_ARRAY, _ext_payload(np.zeros(shape))))
+    return packed[: len(packed) - 8 * count]
+
+
+def _canonical(n: int, m: int, p: int) -> _Canonical:
+    key = (n, m, p)
+    found = _CANONICAL.get(key)
+    if found is None:
+        if len(_CANONICAL) >= 1024:
+            _CANONICAL.clear()
+        found = _CANONICAL[key] = _Canonical(
+            b"\xa1y" + _ext_header((n,)),
+            b"\xa1u" + _ext_header((m,)) if m else b"",
+            b"\xa3psi" + _ext_header((n, p)),
+        )
+    return found
+
+
 class SampleLayout(NamedTuple):
     """What the fast path needs of a PlantSpec, computed once (``SampleLayout.of(spec)``).
 
@@ -804,13 +841,15 @@ class SampleLayout(NamedTuple):
     library: bool
     inputs_required: bool
     spec: PlantSpec
+    canonical: _Canonical
 
     @classmethod
     def of(cls, spec: PlantSpec) -> SampleLayout:
         if not isinstance(spec, PlantSpec):
             raise SchemaError("spec", "a PlantSpec", type(spec).__name__)
         library = spec.library is not None
-        return cls(spec.n, spec.m, spec.p, library, library and spec.m > 0, spec)
+        return cls(spec.n, spec.m, spec.p, library, library and spec.m > 0, spec,
+                   _canonical(spec.n, spec.m, spec.p))
 
 
 _LAYOUTS: dict[int, SampleLayout] = {}
@@ -981,6 +1020,90 @@ def _fast_sample(obj: Any, payload: bytes, fmt: Format, layout: SampleLayout) ->
     return _new_tuple(FastSample, (seq, t, y, u, psi))
 
 
+def _canonical_array(payload: bytes, pos: int, shape: tuple[int, ...], count: int
+                     ) -> FloatArray | None:
+    """A read-only, aligned float64 array of the payload's values, or None if one is not
+    finite."""
+    data = payload[pos : pos + 8 * count]  # a fresh, aligned bytes object the array keeps
+    if len(data) != 8 * count:
+        return None  # truncated
+    if _ALIGNED_SLICES:
+        array: FloatArray = np.ndarray(shape, _F8, data)  # read-only: bytes are immutable
+    else:
+        array = np.frombuffer(data, _F8).reshape(shape).copy()
+        array.setflags(write=False)
+    top = data[7::8]  # sign + high exponent bits of every float64: 0x7f / 0xff if inf or NaN
+    if (0x7F in top or 0xFF in top) and not np.isfinite(array).all():
+        return None  # an exponent of all ones somewhere (only then look closer)
+    return array
+
+
+def _canonical_sample(payload: bytes, layout: SampleLayout) -> FastSample | None:
+    """The Sample exactly as `encode` writes it (keys in field order, seq as a msgpack uint,
+    t as float64, arrays as ext 1), parsed by position without unpacking; None for any other
+    payload (which then takes the general fast path). Accepts a subset of what that path does.
+    """
+    if not payload.startswith(_CANONICAL_PREFIX):
+        return None
+    pos = len(_CANONICAL_PREFIX)
+    head = payload[pos] if len(payload) > pos else -1
+    if 0 <= head < 0x80:
+        seq = head
+        pos += 1
+    else:
+        size = _UINT_SIZES.get(head, 0)
+        if not size:
+            return None
+        seq = int.from_bytes(payload[pos + 1 : pos + 1 + size], "big")
+        pos += 1 + size
+        if seq > _SEQ_MAX:
+            return None
+    if not payload.startswith(_CANONICAL_T, pos) or len(payload) < pos + 11:
+        return None
+    (t,) = _BE_DOUBLE.unpack_from(payload, pos + 3)
+    if not math.isfinite(t):
+        return None
+    pos += 11
+    tpl = layout.canonical
+    n, m, p = layout.n, layout.m, layout.p
+    if not payload.startswith(tpl.y, pos):
+        return None
+    pos += len(tpl.y)
+    y = _canonical_array(payload, pos, (n,), n)
+    if y is None:
+        return None
+    pos += 8 * n
+    u: FloatArray | None = None
+    if payload.startswith(_U_NIL, pos):
+        if layout.inputs_required:
+            return None
+        pos += len(_U_NIL)
+    elif tpl.u and payload.startswith(tpl.u, pos):
+        pos += len(tpl.u)
+        u = _canonical_array(payload, pos, (m,), m)
+        if u is None:
+            return None
+        pos += 8 * m
+    else:
+        return None
+    psi: FloatArray | None = None
+    if payload.startswith(_PSI_NIL, pos):
+        if not layout.library:
+            return None
+        pos += len(_PSI_NIL)
+    elif payload.startswith(tpl.psi, pos):
+        pos += len(tpl.psi)
+        psi = _canonical_array(payload, pos, (n, p), n * p)
+        if psi is None:
+            return None
+        pos += 8 * n * p
+    else:
+        return None
+    if pos != len(payload):
+        return None
+    return _new_tuple(FastSample, (seq, t, y, u, psi))
+
+
 def _fast_seq(seq_list: object) -> IntArray:
     """A batch's seq list as int64: ints (not bools) 0 … 2^63-1, strictly increasing."""
     if type(seq_list) is not list or not 1 <= len(seq_list) <= limits.MAX_BATCH:
@@ -1067,6 +1190,9 @@ def decode_sample_fast(
     layout = spec if type(spec) is SampleLayout else _layout(spec)
     if (encoding == MSGPACK_ENCODING and type(data) is bytes
             and 0 < len(data) <= limits.MAX_PAYLOAD_BYTES):  # the hot path, inlined
+        canonical = _canonical_sample(data, layout)
+        if canonical is not None:
+            return canonical
         payload = data
         fmt: Format = "msgpack"
         obj = _unpack(payload, _FAST_SMALL, _FAST_FULL)

@@ -918,3 +918,30 @@ def test_fast_arrays_are_aligned_read_only_copies() -> None:
 
 def test_fast_path_refuses_a_spec_that_is_not_one() -> None:
     assert raises(lambda: decode_sample_fast(mp(GOOD), MSGPACK, {"n": 2})).argument == "spec"  # type: ignore[arg-type]
+
+
+def test_our_own_encoding_takes_the_positional_parser_and_truncation_is_refused() -> None:
+    """`encode`'s canonical byte layout is parsed by position (`_canonical_sample`); any
+    deviation falls back to the general path, and a cut-off payload is a SchemaError."""
+    from schemas.codec import SampleLayout, _canonical_sample
+
+    spec = PlantSpec(n_states=2, n_params=6, dt=1e-3)
+    layout = SampleLayout.of(spec)
+    sample = Sample(seq=70_000, t=1.5, y=np.array([0.1, -0.2]), psi=np.full((2, 6), 0.01))
+    data = encode(sample)
+    parsed = _canonical_sample(data, layout)
+    assert parsed is not None
+    assert parsed.seq == 70_000 and parsed.t == 1.5
+    assert np.array_equal(parsed.y, sample.y) and np.array_equal(parsed.psi, sample.psi)
+    assert parsed.u is None
+    for cut in (1, 8, 17, len(data) - 1):
+        assert _canonical_sample(data[:cut], layout) is None
+        with pytest.raises(SchemaError):
+            decode_sample_fast(data[:cut], "application/msgpack", spec)
+    nan_y = bytearray(data)
+    nan_y[data.index(np.float64(0.1).tobytes()) : data.index(np.float64(0.1).tobytes()) + 8] = (
+        np.float64("nan").tobytes()
+    )
+    assert _canonical_sample(bytes(nan_y), layout) is None
+    with pytest.raises(SchemaError):
+        decode_sample_fast(bytes(nan_y), "application/msgpack", spec)
