@@ -931,8 +931,10 @@ def test_our_own_encoding_takes_the_positional_parser_and_truncation_is_refused(
     data = encode(sample)
     parsed = _canonical_sample(data, layout)
     assert parsed is not None
-    assert parsed.seq == 70_000 and parsed.t == 1.5
-    assert np.array_equal(parsed.y, sample.y) and np.array_equal(parsed.psi, sample.psi)
+    assert parsed.seq == 70_000
+    assert parsed.t == 1.5
+    assert np.array_equal(parsed.y, sample.y)
+    assert np.array_equal(parsed.psi, sample.psi)
     assert parsed.u is None
     for cut in (1, 8, 17, len(data) - 1):
         assert _canonical_sample(data[:cut], layout) is None
