@@ -16,7 +16,7 @@ from schemas.codec import (
     encoding_for,
     format_of,
 )
-from schemas.errors import InvalidArgumentError, LibraryError, WyndaError
+from schemas.errors import InvalidArgumentError, LibraryError, SchemaError, WyndaError
 from schemas.library import CandidateLibrary, default_names, polynomial_terms
 
 __all__ = [
@@ -26,6 +26,7 @@ __all__ = [
     "InvalidArgumentError",
     "LibraryError",
     "SampleLayout",
+    "SchemaError",
     "WyndaError",
     "decode",
     "decode_batch_fast",
