@@ -406,31 +406,38 @@ def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on
 @_jit
 def _lu_factor_1(A: np.ndarray, base: int, m: int) -> bool:  # pragma: no cover - compiled
     """`_lu_factor` for one plant: same operations in the same order; False on a bad pivot."""
+    flat = A[base : base + m * m]
+    if flat.shape[0] != m * m:
+        raise ValueError("_lu_factor_1: buffer too short")
+    # A row-major m × m view with constant strides (see _step_plant): cheap, and vectorisable.
+    F = np.lib.stride_tricks.as_strided(flat, shape=(m, m), strides=(m * 8, 8))
     ok = True
     for k in range(m):
-        kk = base + k * m + k
-        pivot = A[kk]
+        pivot = F[k, k]
         if not (pivot > 0.0 and pivot < np.inf):
             ok = False
         for i in range(k + 1, m):
-            ik = base + i * m + k
-            A[ik] = A[ik] / A[kk]
+            lik = F[i, k] / pivot
+            F[i, k] = lik
             for j in range(k + 1, m):
-                A[base + i * m + j] -= A[ik] * A[base + k * m + j]
+                F[i, j] -= lik * F[k, j]
     return ok
 
 
 @_jit
 def _lu_solve_1(A: np.ndarray, base: int, m: int, v: np.ndarray,
                 vbase: int) -> None:  # pragma: no cover - compiled
-    """`_lu_solve` for one plant."""
+    """`_lu_solve` for one plant (the running value of v[i] is kept in a register)."""
     for i in range(m):
+        acc = v[vbase + i]
         for j in range(i):
-            v[vbase + i] -= A[base + i * m + j] * v[vbase + j]
+            acc -= A[base + i * m + j] * v[vbase + j]
+        v[vbase + i] = acc
     for i in range(m - 1, -1, -1):
+        acc = v[vbase + i]
         for j in range(i + 1, m):
-            v[vbase + i] -= A[base + i * m + j] * v[vbase + j]
-        v[vbase + i] = v[vbase + i] / A[base + i * m + i]
+            acc -= A[base + i * m + j] * v[vbase + j]
+        v[vbase + i] = acc / A[base + i * m + i]
 
 
 @_jit
@@ -438,12 +445,22 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
     n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, y: np.ndarray,
     Psi: np.ndarray, O: np.ndarray, T: np.ndarray,
 ) -> int:  # pragma: no cover - compiled
-    """`_step_block` for a single plant, with 1-D rows instead of lanes.
+    """`_step_block` for a single plant, with loops along the plant's own rows.
 
     Every output element is computed by the same operations in the same order as in
-    `_step_block` (only the loop nesting differs: the innermost loop runs along contiguous
-    rows instead of over a reduction, so the long products vectorise). Results are therefore
-    identical to the bank's; the contract tests check it.
+    `_step_block`: each sum starts from 0.0 and adds its terms in the same order, each product
+    has its operands in the same order. Only the loop nesting and the memory layout differ:
+
+    * the buffers are viewed once as 2-D arrays (`view`), and the inner loops run along
+      contiguous rows, ``A[i, j]`` with i fixed, which LLVM vectorises;
+    * matrix products are blocked: a pass over a row adds up to four consecutive terms of
+      each sum, ``d[j] = (((d[j] + t0) + t1) + t2) + t3`` (the same left-to-right additions as
+      four passes, with a quarter of the loads and stores), and two output rows share a pass;
+    * the n × n solves for Kx and Kθ treat all right-hand sides at once, as row operations on
+      a block whose columns are the right-hand sides (`solve_rows`);
+    * long running sums are interleaved, four independent sums at a time.
+
+    Results are therefore identical to the bank's; the contract tests check it.
     """
     sx, sth, sPx, sPt, sG, scr = off[0], off[1], off[2], off[3], off[4], off[5]
     cRx, cRt = off[6], off[7]
@@ -452,13 +469,11 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
         off[14], off[15], off[16], off[17], off[18], off[19], off[20]
     )
     nn, np_ = n * n, n * p
-    tS = 0
+    # Scratch in T: three n × p blocks, three n × n systems, then vectors.
+    tS = 3 * np_
     tOm = tS + nn
     tM = tOm + nn
-    tGP = tM + nn
-    tGp = tGP + np_
-    tGpP = tGp + np_
-    tv = tGpP + np_
+    tv = tM + nn
     tr = tv + n
     tkte = tr + n
     safe = C[4] != 0.0
@@ -467,127 +482,359 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
     for i in range(n):
         if not np.isfinite(y[i]):
             return STATUS_Y_NOT_FINITE
+    bad = False
     for i in range(n):
         for j in range(p):
-            if not np.isfinite(Psi[i, j]):
-                return STATUS_PSI_NOT_FINITE
+            v = Psi[i, j]
+            bad |= v - v != 0.0  # not finite (NaN or ±inf); branch-free, so it vectorises
+    if bad:
+        return STATUS_PSI_NOT_FINITE
     status = STATUS_OK
 
+    # 2-D views, made once. A[i, j] with i fixed in the inner loop is a plain vector loop to
+    # LLVM, where A[base + j] is not (numba's negative-index fix-up stays in the loop) and a
+    # slice taken inside a loop costs a reference-count update per pass. as_strided with
+    # constant strides is as cheap as a slice and keeps the rows unit-stride for LLVM; a
+    # reshape would cost ~20 ns per view, which small plants notice.
+    def view(a: np.ndarray, start: int, rows: int, cols: int) -> np.ndarray:
+        # a[start:] as a rows × cols float64 matrix, without a copy
+        flat = a[start : start + rows * cols]
+        if flat.shape[0] != rows * cols:
+            raise ValueError("_step_plant: buffer too short for its layout")
+        return np.lib.stride_tricks.as_strided(flat, shape=(rows, cols), strides=(cols * 8, 8))
+
+    Pt, G = view(X, sPt, p, p), view(X, sG, n, p)  # priors Pθ, Γ
+    Po, Go = view(O, oPt, p, p), view(O, oG, n, p)  # outputs Pθ, Γ
+    Kx, Kt = view(O, oKx, n, n), view(O, oKt, p, n)
+    # Scratch: Γ Pθ, Γ⁺ Pθ (MATLAB form) and Γ⁺; V, the right-hand side Γ Pθ solved in place
+    # into Kθᵀ, is Γ Pθ itself in the MATLAB form (which needs Γ Pθ only for Ω) and a copy in
+    # the unused Γ⁺ Pθ rows otherwise. Sx = (Px + Rx)ᵀ, Om = Ω and M (in W, which holds the Kx
+    # solve block first, then Γ Pθ Γᵀ) are each replaced by their LU factors.
+    GP, GpP, Gp = view(T, 0, n, p), view(T, np_, n, p), view(T, 2 * np_, n, p)
+    V = GP if matlab else GpP
+    S = GpP if matlab else GP  # the product Kθ multiplies in the Pθ update
+    Sx, Om, W = view(T, tS, n, n), view(T, tOm, n, n), view(T, tM, n, n)
+
+    def solve_rows(F: np.ndarray, R: np.ndarray, m: int) -> None:
+        # Solve (L U) z = r in place for every column r of the m-row block R, L U being the
+        # factors in F: _lu_solve's row operations, each applied to a whole row of R, up to
+        # four per pass, R[i] = (((R[i] − a0 R[j]) − a1 R[j + 1]) − ...) (the same
+        # subtractions in the same order).
+        L = R.shape[1]
+        for i in range(m):
+            j = 0
+            while j + 4 <= i:
+                a0, a1, a2, a3 = F[i, j], F[i, j + 1], F[i, j + 2], F[i, j + 3]
+                for c in range(L):
+                    R[i, c] = (
+                        ((R[i, c] - a0 * R[j, c]) - a1 * R[j + 1, c]) - a2 * R[j + 2, c]
+                    ) - a3 * R[j + 3, c]
+                j += 4
+            while j < i:
+                a0 = F[i, j]
+                for c in range(L):
+                    R[i, c] -= a0 * R[j, c]
+                j += 1
+        for i in range(m - 1, -1, -1):
+            j = i + 1
+            while j + 4 <= m:
+                a0, a1, a2, a3 = F[i, j], F[i, j + 1], F[i, j + 2], F[i, j + 3]
+                for c in range(L):
+                    R[i, c] = (
+                        ((R[i, c] - a0 * R[j, c]) - a1 * R[j + 1, c]) - a2 * R[j + 2, c]
+                    ) - a3 * R[j + 3, c]
+                j += 4
+            while j < m:
+                a0 = F[i, j]
+                for c in range(L):
+                    R[i, c] -= a0 * R[j, c]
+                j += 1
+            d = F[i, i]
+            for c in range(L):
+                R[i, c] = R[i, c] / d
+
+    def minus_products(
+        D: np.ndarray, B: np.ndarray, A: np.ndarray, S: np.ndarray, m: int, q: int
+    ) -> None:
+        # D[i, :] = B[i, :] − Σ_{k<q} A[i, k] S[k, :] for the m rows i, each sum starting from
+        # 0.0 with k ascending. Two rows (i0, i1) per pass over rows of S: the first pass adds
+        # q mod 4 (or 4) terms, the others four each, and the last one also subtracts from B.
+        # When m is odd the last row is paired with the row before it, which is recomputed
+        # identically (m = 1: with itself; each pass reads both rows before writing them).
+        L = D.shape[1]
+        f = q % 4
+        if f == 0:
+            f = 4
+        i = 0
+        while i < m:
+            i0 = i if i + 1 < m else max(i - 1, 0)
+            i1 = i0 + 1 if i0 + 1 < m else i0
+            a0, c0 = A[i0, 0], A[i1, 0]
+            if f == 1:
+                for j in range(L):
+                    x0 = S[0, j]
+                    D[i0, j] = 0.0 + a0 * x0
+                    D[i1, j] = 0.0 + c0 * x0
+            elif f == 2:
+                a1, c1 = A[i0, 1], A[i1, 1]
+                for j in range(L):
+                    x0, x1 = S[0, j], S[1, j]
+                    D[i0, j] = (0.0 + a0 * x0) + a1 * x1
+                    D[i1, j] = (0.0 + c0 * x0) + c1 * x1
+            elif f == 3:
+                a1, a2, c1, c2 = A[i0, 1], A[i0, 2], A[i1, 1], A[i1, 2]
+                for j in range(L):
+                    x0, x1, x2 = S[0, j], S[1, j], S[2, j]
+                    D[i0, j] = ((0.0 + a0 * x0) + a1 * x1) + a2 * x2
+                    D[i1, j] = ((0.0 + c0 * x0) + c1 * x1) + c2 * x2
+            else:
+                a1, a2, a3 = A[i0, 1], A[i0, 2], A[i0, 3]
+                c1, c2, c3 = A[i1, 1], A[i1, 2], A[i1, 3]
+                for j in range(L):
+                    x0, x1, x2, x3 = S[0, j], S[1, j], S[2, j], S[3, j]
+                    D[i0, j] = (((0.0 + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3
+                    D[i1, j] = (((0.0 + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3
+            k = f
+            if k == q:
+                for j in range(L):
+                    u, w = D[i0, j], D[i1, j]
+                    D[i0, j] = B[i0, j] - u
+                    D[i1, j] = B[i1, j] - w
+            while k < q:
+                a0, a1, a2, a3 = A[i0, k], A[i0, k + 1], A[i0, k + 2], A[i0, k + 3]
+                c0, c1, c2, c3 = A[i1, k], A[i1, k + 1], A[i1, k + 2], A[i1, k + 3]
+                k0 = k
+                k += 4
+                if k < q:
+                    for j in range(L):
+                        x0, x1 = S[k0, j], S[k0 + 1, j]
+                        x2, x3 = S[k0 + 2, j], S[k0 + 3, j]
+                        u, w = D[i0, j], D[i1, j]
+                        D[i0, j] = (((u + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3
+                        D[i1, j] = (((w + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3
+                else:
+                    for j in range(L):
+                        x0, x1 = S[k0, j], S[k0 + 1, j]
+                        x2, x3 = S[k0 + 2, j], S[k0 + 3, j]
+                        u, w = D[i0, j], D[i1, j]
+                        D[i0, j] = B[i0, j] - ((((u + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3)
+                        D[i1, j] = B[i1, j] - ((((w + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3)
+            i += 2
+
+
+    e = O[oe : oe + n]
+    th = O[oth : oth + p]
+    kte = T[tkte : tkte + p]
+
+    # Kx = Px (Px + Rx)⁻¹: Sᵀ Kx[i, :]ᵀ = Px[i, :]ᵀ for all rows i at once, on the transposed
+    # right-hand sides W[j, i] = Px[i, j] (the same arithmetic as n separate solves).
     for i in range(n):
         for j in range(n):
-            T[tS + i * n + j] = X[sPx + j * n + i] + C[cRx + j * n + i]
+            Sx[i, j] = X[sPx + j * n + i] + C[cRx + j * n + i]
     if not _lu_factor_1(T, tS, n):
         status = STATUS_SINGULAR_GAIN
     for i in range(n):
         for j in range(n):
-            T[tv + j] = X[sPx + i * n + j]
-        _lu_solve_1(T, tS, n, T, tv)
+            W[j, i] = X[sPx + i * n + j]
+    solve_rows(Sx, W, n)
+    for i in range(n):
         for j in range(n):
-            O[oKx + i * n + j] = T[tv + j]
+            Kx[i, j] = W[j, i]
 
-    T[tGP : tGP + np_] = 0.0
-    # Slices, not offset arithmetic, in the long inner loops: numba can then drop its
-    # negative-index checks and vectorise them (5x on a 100 x 100 axpy).
+    # Γ⁺ = Γ − Kx Γ (it needs only Kx, so it is formed first: the MATLAB form's Γ⁺ Pθ then
+    # shares the passes over Pθ with Γ Pθ).
+    minus_products(Gp, G, Kx, G, n, n)
+
+    # GP[i, j] = Σ_k Γ[i, k] Pθ[k, j] and (MATLAB form) GpP[i, j] = Σ_k Γ⁺[i, k] Pθ[k, j], k
+    # ascending from 0.0; each pass over four rows of Pθ updates two output rows: rows i and
+    # i + 1 of GP, or row i of both GP and GpP.
     for i in range(n):
-        dst = T[tGP + i * p : tGP + i * p + p]
-        for k in range(p):
-            g = X[sG + i * p + k]
-            src = X[sPt + k * p : sPt + k * p + p]
+        for j in range(p):
+            GP[i, j] = 0.0
+            if matlab:
+                GpP[i, j] = 0.0
+    k = 0
+    while k + 4 <= p:
+        if matlab:
+            for i in range(n):
+                a0, a1, a2, a3 = G[i, k], G[i, k + 1], G[i, k + 2], G[i, k + 3]
+                c0, c1, c2, c3 = Gp[i, k], Gp[i, k + 1], Gp[i, k + 2], Gp[i, k + 3]
+                for j in range(p):
+                    x0, x1, x2, x3 = Pt[k, j], Pt[k + 1, j], Pt[k + 2, j], Pt[k + 3, j]
+                    GP[i, j] = (((GP[i, j] + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3
+                    GpP[i, j] = (((GpP[i, j] + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3
+        else:
+            i = 0
+            while i + 2 <= n:
+                a0, a1, a2, a3 = G[i, k], G[i, k + 1], G[i, k + 2], G[i, k + 3]
+                c0, c1 = G[i + 1, k], G[i + 1, k + 1]
+                c2, c3 = G[i + 1, k + 2], G[i + 1, k + 3]
+                for j in range(p):
+                    x0, x1, x2, x3 = Pt[k, j], Pt[k + 1, j], Pt[k + 2, j], Pt[k + 3, j]
+                    GP[i, j] = (((GP[i, j] + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3
+                    GP[i + 1, j] = (((GP[i + 1, j] + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3
+                i += 2
+            if i < n:
+                a0, a1, a2, a3 = G[i, k], G[i, k + 1], G[i, k + 2], G[i, k + 3]
+                for j in range(p):
+                    x0, x1, x2, x3 = Pt[k, j], Pt[k + 1, j], Pt[k + 2, j], Pt[k + 3, j]
+                    GP[i, j] = (((GP[i, j] + a0 * x0) + a1 * x1) + a2 * x2) + a3 * x3
+        k += 4
+    while k < p:
+        for i in range(n):
+            a0 = G[i, k]
             for j in range(p):
-                dst[j] += g * src[j]
-    T[tOm : tOm + nn] = 0.0
+                GP[i, j] = GP[i, j] + a0 * Pt[k, j]
+            if matlab:
+                c0 = Gp[i, k]
+                for j in range(p):
+                    GpP[i, j] = GpP[i, j] + c0 * Pt[k, j]
+        k += 1
+
+    # W[i, j] = Σ_k GP[i, k] Γ[j, k], as running sums along the rows, four j at a time;
+    # Ω = W + Rθ, M = W + Px + Rx.
     for i in range(n):
-        dst = T[tOm + i * n : tOm + i * n + n]  # row i of Ω
-        for k in range(p):
-            a = T[tGP + i * p + k]
-            src = X[sG + k : sG + np_ : p]  # column k of Γ
-            for j in range(n):
-                dst[j] += a * src[j]
+        j = 0
+        while j + 4 <= n:
+            s0 = s1 = s2 = s3 = 0.0
+            for k in range(p):
+                g = GP[i, k]
+                s0 += g * G[j, k]
+                s1 += g * G[j + 1, k]
+                s2 += g * G[j + 2, k]
+                s3 += g * G[j + 3, k]
+            W[i, j] = s0
+            W[i, j + 1] = s1
+            W[i, j + 2] = s2
+            W[i, j + 3] = s3
+            j += 4
+        while j < n:
+            s0 = 0.0
+            for k in range(p):
+                s0 += GP[i, k] * G[j, k]
+            W[i, j] = s0
+            j += 1
     for i in range(n):
         for j in range(n):
-            r = tOm + i * n + j
-            T[tM + i * n + j] = T[r] + X[sPx + i * n + j] + C[cRx + i * n + j]
-            T[r] += C[cRt + i * n + j]
+            w = W[i, j]
+            Om[i, j] = w + C[cRt + i * n + j]
+            W[i, j] = w + X[sPx + i * n + j] + C[cRx + i * n + j]
     if not _lu_factor_1(T, tOm, n) and status == STATUS_OK:
         status = STATUS_SINGULAR_OMEGA
-    # Kθ = (Ω⁻¹ Γ Pθ)ᵀ for all p columns at once, in one sweep of row operations (the same
-    # arithmetic as p separate solves, vectorised along p). The right-hand side lives in the
-    # GpP scratch, which is not needed until later.
-    T[tGpP : tGpP + np_] = T[tGP : tGP + np_]
-    for i in range(n):
-        dst = T[tGpP + i * p : tGpP + i * p + p]
-        for j in range(i):
-            a = T[tOm + i * n + j]
-            src = T[tGpP + j * p : tGpP + j * p + p]
-            for c in range(p):
-                dst[c] -= a * src[c]
-    for i in range(n - 1, -1, -1):
-        dst = T[tGpP + i * p : tGpP + i * p + p]
-        for j in range(i + 1, n):
-            a = T[tOm + i * n + j]
-            src = T[tGpP + j * p : tGpP + j * p + p]
-            for c in range(p):
-                dst[c] -= a * src[c]
-        d = T[tOm + i * n + i]
-        for c in range(p):
-            dst[c] = dst[c] / d
-    for i in range(p):
-        for j in range(n):
-            O[oKt + i * n + j] = T[tGpP + j * p + i]
 
-    T[tGp : tGp + np_] = 0.0
-    for i in range(n):
-        dst = T[tGp + i * p : tGp + i * p + p]
-        for k in range(n):
-            kx = O[oKx + i * n + k]
-            src = X[sG + k * p : sG + k * p + p]
+    if not matlab:
+        for i in range(n):
             for j in range(p):
-                dst[j] += kx * src[j]
-        src = X[sG + i * p : sG + i * p + p]
-        for j in range(p):
-            dst[j] = src[j] - dst[j]
-
-    for i in range(n):
-        O[oe + i] = y[i] - X[sx + i]
+                V[i, j] = GP[i, j]
+    # Kθ = (Ω⁻¹ Γ Pθ)ᵀ for all p columns of Γ Pθ at once.
+    solve_rows(Om, V, n)
     for i in range(p):
-        T[tkte + i] = 0.0
         for j in range(n):
-            T[tkte + i] += O[oKt + i * n + j] * O[oe + j]
+            Kt[i, j] = V[j, i]
+
+    # Innovation and corrections: x̂ = x̂⁻ + Kx e + Γ⁺ Kθ e ; θ̂ = θ̂⁻ − Kθ e (or posterior).
+    # Kθ e and Kθ r run along the rows of V = Kθᵀ; the long sums Γ⁺ (Kθ e) are interleaved.
     for i in range(n):
-        T[tv + i] = 0.0
-        T[tr + i] = 0.0
+        e[i] = y[i] - X[sx + i]
+    for i in range(p):
+        kte[i] = 0.0
+    for j in range(n):
+        ej = e[j]
+        for i in range(p):
+            kte[i] = kte[i] + V[j, i] * ej
+    for i in range(n):
+        acc = 0.0
         for j in range(n):
-            T[tv + i] += O[oKx + i * n + j] * O[oe + j]
+            acc += Kx[i, j] * e[j]
+        T[tv + i] = acc
+    i = 0
+    while i + 4 <= n:
+        s0 = s1 = s2 = s3 = 0.0
         for k in range(p):
-            T[tr + i] += T[tGp + i * p + k] * T[tkte + k]
+            q = kte[k]
+            s0 += Gp[i, k] * q
+            s1 += Gp[i + 1, k] * q
+            s2 += Gp[i + 2, k] * q
+            s3 += Gp[i + 3, k] * q
+        T[tr + i] = s0
+        T[tr + i + 1] = s1
+        T[tr + i + 2] = s2
+        T[tr + i + 3] = s3
+        i += 4
+    if i + 2 <= n:
+        s0 = s1 = 0.0
+        for k in range(p):
+            q = kte[k]
+            s0 += Gp[i, k] * q
+            s1 += Gp[i + 1, k] * q
+        T[tr + i] = s0
+        T[tr + i + 1] = s1
+        i += 2
+    if i < n:
+        s0 = 0.0
+        for k in range(p):
+            s0 += Gp[i, k] * kte[k]
+        T[tr + i] = s0
+    for i in range(n):
         O[oxh + i] = X[sx + i] + (T[tv + i] + T[tr + i])
     for i in range(n):
-        T[tr + i] = y[i] - O[oxh + i]
+        T[tr + i] = y[i] - O[oxh + i]  # posterior residual (MATLAB form)
+    if matlab:
+        for i in range(p):
+            th[i] = 0.0
+        for j in range(n):
+            rj = T[tr + j]
+            for i in range(p):
+                th[i] = th[i] + V[j, i] * rj
+        for i in range(p):
+            th[i] = X[sth + i] - th[i]
+    else:
+        for i in range(p):
+            th[i] = X[sth + i] - kte[i]
     for i in range(p):
-        if matlab:
-            acc = 0.0
-            for j in range(n):
-                acc += O[oKt + i * n + j] * T[tr + j]
-            O[oth + i] = X[sth + i] - acc
-        else:
-            O[oth + i] = X[sth + i] - T[tkte + i]
-        O[othp + i] = O[oth + i]
+        O[othp + i] = th[i]
 
+    # Prediction: x̂⁻ ← x̂ + Ψ θ̂ ;  Γ ← Γ⁺ − Ψ
+    i = 0
+    while i + 4 <= n:
+        s0 = s1 = s2 = s3 = 0.0
+        for k in range(p):
+            q = th[k]
+            s0 += Psi[i, k] * q
+            s1 += Psi[i + 1, k] * q
+            s2 += Psi[i + 2, k] * q
+            s3 += Psi[i + 3, k] * q
+        O[oxp + i] = O[oxh + i] + s0
+        O[oxp + i + 1] = O[oxh + i + 1] + s1
+        O[oxp + i + 2] = O[oxh + i + 2] + s2
+        O[oxp + i + 3] = O[oxh + i + 3] + s3
+        i += 4
+    if i + 2 <= n:
+        s0 = s1 = 0.0
+        for k in range(p):
+            q = th[k]
+            s0 += Psi[i, k] * q
+            s1 += Psi[i + 1, k] * q
+        O[oxp + i] = O[oxh + i] + s0
+        O[oxp + i + 1] = O[oxh + i + 1] + s1
+        i += 2
+    if i < n:
+        s0 = 0.0
+        for k in range(p):
+            s0 += Psi[i, k] * th[k]
+        O[oxp + i] = O[oxh + i] + s0
     for i in range(n):
-        O[oxp + i] = 0.0
         for j in range(p):
-            O[oxp + i] += Psi[i, j] * O[oth + j]
-        O[oxp + i] = O[oxh + i] + O[oxp + i]
-        for j in range(p):
-            O[oG + i * p + j] = T[tGp + i * p + j] - Psi[i, j]
+            Go[i, j] = Gp[i, j] - Psi[i, j]
 
+    # Px ← λx⁻¹ (Px − Kx Px), symmetrised with safeguards.
+    inv_lx = 1.0 / C[0]
     for i in range(n):
         for j in range(n):
-            r = oPx + i * n + j
-            O[r] = 0.0
+            acc = 0.0
             for k in range(n):
-                O[r] += O[oKx + i * n + k] * X[sPx + k * n + j]
-            O[r] = (X[sPx + i * n + j] - O[r]) * (1.0 / C[0])
+                acc += Kx[i, k] * X[sPx + k * n + j]
+            O[oPx + i * n + j] = (X[sPx + i * n + j] - acc) * inv_lx
     if safe:
         for i in range(n):
             for j in range(i + 1, n):
@@ -595,37 +842,22 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
                 O[oPx + i * n + j] = a
                 O[oPx + j * n + i] = a
 
-    if matlab:
-        for i in range(n * p):
-            T[tGpP + i] = 0.0
-        for i in range(n):
-            dst = T[tGpP + i * p : tGpP + i * p + p]
-            for k in range(p):
-                g = T[tGp + i * p + k]
-                src = X[sPt + k * p : sPt + k * p + p]
-                for j in range(p):
-                    dst[j] += g * src[j]
-    src = tGpP if matlab else tGP
-    O[oPt : oPt + p * p] = 0.0
-    for i in range(p):
-        dst = O[oPt + i * p : oPt + i * p + p]
-        for k in range(n):
-            kt = O[oKt + i * n + k]
-            row = T[src + k * p : src + k * p + p]
-            for j in range(p):
-                dst[j] += kt * row[j]
+    # Pθ − Kθ S, and the traces (the diagonal of Kθ S formed on its own, by the same
+    # operations).
     trace_prior = 0.0
     trace_removed = 0.0
+    for i in range(p):
+        s0 = 0.0
+        for k in range(n):
+            s0 += Kt[i, k] * S[k, i]
+        trace_prior += Pt[i, i]
+        trace_removed += s0
+    minus_products(Po, Pt, Kt, S, p, n)
     trace_post = 0.0
     for i in range(p):
-        trace_prior += X[sPt + i * p + i]
-        trace_removed += O[oPt + i * p + i]
-        dst = O[oPt + i * p : oPt + i * p + p]
-        src = X[sPt + i * p : sPt + i * p + p]
-        for j in range(p):
-            dst[j] = src[j] - dst[j]
-        trace_post += O[oPt + i * p + i]
+        trace_post += Po[i, i]
 
+    # Forgetting. Plain: ÷ λθ. Safeguards: information-budgeted forgetting and the trace cap.
     lam_t = C[1]
     if safe:
         credit = X[scr]
@@ -646,42 +878,65 @@ def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by st
         inflate = 1.0 / lam_t
         new_credit = X[scr]
         O[ofg] = lam_t
+    if safe:
+        # ½ (Pθ[i, j] + Pθ[j, i]) · inflate for each pair i < j, two rows i at a time so
+        # that the partners Pθ[j, i], Pθ[j, i + 1] are adjacent.
+        for i in range(p):
+            Po[i, i] *= inflate
+        i = 0
+        while i + 1 < p:
+            a = 0.5 * (Po[i, i + 1] + Po[i + 1, i]) * inflate
+            Po[i, i + 1] = a
+            Po[i + 1, i] = a
+            for j in range(i + 2, p):
+                a0 = 0.5 * (Po[i, j] + Po[j, i]) * inflate
+                a1 = 0.5 * (Po[i + 1, j] + Po[j, i + 1]) * inflate
+                Po[i, j] = a0
+                Po[j, i] = a0
+                Po[i + 1, j] = a1
+                Po[j, i + 1] = a1
+            i += 2
+    else:
+        for i in range(p):
+            for j in range(p):
+                Po[i, j] *= inflate
     for i in range(p):
-        O[oPt + i * p + i] *= inflate
-        row = O[oPt + i * p : oPt + i * p + p]
-        col = O[oPt + i : oPt + p * p : p]
-        if safe:
-            for j in range(i + 1, p):
-                a = 0.5 * (row[j] + col[j]) * inflate
-                row[j] = a
-                col[j] = a
-        else:
-            for j in range(i + 1, p):
-                row[j] *= inflate
-                col[j] *= inflate
-    for i in range(p):
-        d = O[oPt + i * p + i]
+        d = Po[i, i]
         O[ostd + i] = np.sqrt(d) if d > 0.0 else 0.0
 
+    # NIS = eᵀ (Px + Rx + Γ Pθ Γᵀ)⁻¹ e with this step's priors.
     if not _lu_factor_1(T, tM, n) and status == STATUS_OK:
         status = STATUS_SINGULAR_INNOVATION
     for i in range(n):
-        T[tv + i] = O[oe + i]
+        T[tv + i] = e[i]
     _lu_solve_1(T, tM, n, T, tv)
-    O[onis] = 0.0
+    acc = 0.0
     for i in range(n):
-        O[onis] += O[oe + i] * T[tv + i]
+        acc += e[i] * T[tv + i]
+    O[onis] = acc
 
+    # Commit only a fully finite result.
     if status != STATUS_OK:
         return status
-    for value in O:
-        if not np.isfinite(value):
-            return STATUS_NOT_FINITE_RESULT
-    X[sx : sx + n] = O[oxp : oxp + n]
-    X[sth : sth + p] = O[oth : oth + p]
-    X[sPx : sPx + nn] = O[oPx : oPx + nn]
-    X[sPt : sPt + p * p] = O[oPt : oPt + p * p]
-    X[sG : sG + np_] = O[oG : oG + np_]
+    bad = False
+    for i in range(O.shape[0]):
+        v = O[i]
+        bad |= v - v != 0.0  # not finite (NaN or ±inf); branch-free, so it vectorises
+    if bad:
+        return STATUS_NOT_FINITE_RESULT
+    for i in range(n):
+        X[sx + i] = O[oxp + i]
+    for i in range(p):
+        X[sth + i] = th[i]
+    for i in range(n):
+        for j in range(n):
+            X[sPx + i * n + j] = O[oPx + i * n + j]
+    for i in range(p):
+        for j in range(p):
+            Pt[i, j] = Po[i, j]
+    for i in range(n):
+        for j in range(p):
+            G[i, j] = Go[i, j]
     X[scr] = new_credit
     return STATUS_OK
 
