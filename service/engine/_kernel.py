@@ -120,7 +120,7 @@ def _lu_solve(A: np.ndarray, base: int, m: int, v: np.ndarray, vbase: int,
 
 
 @_jit
-def _step_block(  # noqa: PLR0912, PLR0915 - one recursion, kept in one place on purpose
+def _step_block(
     n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, Yb: np.ndarray,
     Pb: np.ndarray, O: np.ndarray, T: np.ndarray, st: np.ndarray, lanes: int,
 ) -> None:  # pragma: no cover - compiled
@@ -441,7 +441,7 @@ def _lu_solve_1(A: np.ndarray, base: int, m: int, v: np.ndarray,
 
 
 @_jit
-def _step_plant(  # noqa: PLR0912, PLR0915 - mirrors _step_block statement by statement
+def _step_plant(
     n: int, p: int, off: np.ndarray, X: np.ndarray, C: np.ndarray, y: np.ndarray,
     Psi: np.ndarray, O: np.ndarray, T: np.ndarray,
 ) -> int:  # pragma: no cover - compiled
@@ -947,7 +947,7 @@ def scratch_rows(n: int, p: int) -> int:
 
 
 @_jit
-def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width: int):  # type: ignore[no-untyped-def]  # noqa: E501  # pragma: no cover
+def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width: int):  # type: ignore[no-untyped-def]  # pragma: no cover
     """SoA buffers for blocks of `width` plants: X, C, O, Yb, Pb, T, st."""
     return (
         np.empty((ls, width)), np.empty((lc, width)), np.empty((lo, width)),
