@@ -359,8 +359,10 @@ def encode(msg: Message, format: Format = "msgpack") -> bytes:
     if not isinstance(msg, Message):
         raise SchemaError("msg", "a message of schemas.messages", type(msg).__name__)
     try:
-        if format == "msgpack":
-            out: bytes = msgpack.packb(msg, default=_msgpack_default)
+        if format == "msgpack" and type(msg) is Sample:
+            out: bytes = _encode_sample(msg)
+        elif format == "msgpack":
+            out = msgpack.packb(msg, default=_msgpack_default)
         elif format == "json":
             out = msg.__pydantic_serializer__.to_json(msg)
         else:
@@ -373,6 +375,26 @@ def encode(msg: Message, format: Format = "msgpack") -> bytes:
         raise SchemaError("<message>", f"at most {limits.MAX_PAYLOAD_BYTES} bytes encoded",
                           f"{len(out)} bytes")
     return out
+
+
+def _encode_sample(msg: Sample) -> bytes:
+    """A Sample's msgpack bytes built directly: byte for byte what the general encoder writes
+    (the canonical layout `_canonical_sample` reads), without its per-field hooks."""
+    seq = msg.seq
+    if seq < 0x80:
+        seq_bytes = bytes((seq,))
+    else:
+        size = 1 if seq < 1 << 8 else 2 if seq < 1 << 16 else 4 if seq < 1 << 32 else 8
+        seq_bytes = bytes((0xCB + size.bit_length(),)) + seq.to_bytes(size, "big")
+    y, u, psi = msg.y, msg.u, msg.psi
+    tpl = _canonical(y.shape[0], 0 if u is None else u.shape[0],
+                     1 if psi is None else psi.shape[1])
+    return b"".join((
+        _CANONICAL_PREFIX, seq_bytes, _CANONICAL_T, _BE_DOUBLE.pack(msg.t),
+        tpl.y, y.astype(_F8, copy=False).tobytes(),
+        _U_NIL if u is None else tpl.u + u.astype(_F8, copy=False).tobytes(),
+        _PSI_NIL if psi is None else tpl.psi + psi.astype(_F8, copy=False).tobytes(),
+    ))
 
 
 # --- msgpack parsing ----------------------------------------------------------------------------
@@ -823,7 +845,7 @@ def _canonical(n: int, m: int, p: int) -> _Canonical:
             _CANONICAL.clear()
         found = _CANONICAL[key] = _Canonical(
             b"\xa1y" + _ext_header((n,)),
-            b"\xa1u" + _ext_header((m,)) if m else b"",
+            b"\xa1u" + _ext_header((m,)),
             b"\xa3psi" + _ext_header((n, p)),
         )
     return found
@@ -1078,7 +1100,7 @@ def _canonical_sample(payload: bytes, layout: SampleLayout) -> FastSample | None
         if layout.inputs_required:
             return None
         pos += len(_U_NIL)
-    elif tpl.u and payload.startswith(tpl.u, pos):
+    elif payload.startswith(tpl.u, pos):
         pos += len(tpl.u)
         u = _canonical_array(payload, pos, (m,), m)
         if u is None:

@@ -947,3 +947,16 @@ def test_our_own_encoding_takes_the_positional_parser_and_truncation_is_refused(
     assert _canonical_sample(bytes(nan_y), layout) is None
     with pytest.raises(SchemaError):
         decode_sample_fast(bytes(nan_y), "application/msgpack", spec)
+
+
+@pytest.mark.parametrize("seq", [0, 5, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32,
+                                 2**63 - 1])
+def test_direct_sample_encoder_writes_the_general_encoders_bytes(seq: int) -> None:
+    from schemas.codec import _encode_sample, _msgpack_default
+
+    rng = np.random.default_rng(seq % 1000)
+    for u in (None, rng.normal(size=1), rng.normal(size=3)):
+        for psi in (None, rng.normal(size=(2, 6)), rng.normal(size=(2, 1))):
+            sample = Sample(seq=seq, t=float(rng.normal()), y=rng.normal(size=2), u=u, psi=psi)
+            assert _encode_sample(sample) == msgpack.packb(sample, default=_msgpack_default)
+            assert encode(sample) == _encode_sample(sample)
