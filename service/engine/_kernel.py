@@ -456,8 +456,8 @@ def _step_plant(
     * matrix products are blocked: a pass over a row adds up to four consecutive terms of
       each sum, ``d[j] = (((d[j] + t0) + t1) + t2) + t3`` (the same left-to-right additions as
       four passes, with a quarter of the loads and stores), and two output rows share a pass;
-    * the n × n solves for Kx and Kθ treat all right-hand sides at once, as row operations on
-      a block whose columns are the right-hand sides (`solve_rows`);
+    * the n × n solves for Kx and Kθ treat all their right-hand sides at once, as row
+      operations on a block whose columns are the right-hand sides;
     * long running sums are interleaved, four independent sums at a time.
 
     Results are therefore identical to the bank's; the contract tests check it.
@@ -621,7 +621,6 @@ def _step_plant(
                         D[i1, j] = B[i1, j] - ((((w + c0 * x0) + c1 * x1) + c2 * x2) + c3 * x3)
             i += 2
 
-
     e = O[oe : oe + n]
     th = O[oth : oth + p]
     kte = T[tkte : tkte + p]
@@ -636,14 +635,47 @@ def _step_plant(
     for i in range(n):
         for j in range(n):
             W[j, i] = X[sPx + i * n + j]
-    solve_rows(Sx, W, n)
+    for i in range(n):
+        for j in range(i):
+            a = Sx[i, j]
+            for c in range(n):
+                W[i, c] -= a * W[j, c]
+    for i in range(n - 1, -1, -1):
+        for j in range(i + 1, n):
+            a = Sx[i, j]
+            for c in range(n):
+                W[i, c] -= a * W[j, c]
+        d = Sx[i, i]
+        for c in range(n):
+            W[i, c] = W[i, c] / d
     for i in range(n):
         for j in range(n):
             Kx[i, j] = W[j, i]
 
     # Γ⁺ = Γ − Kx Γ (it needs only Kx, so it is formed first: the MATLAB form's Γ⁺ Pθ then
     # shares the passes over Pθ with Γ Pθ).
-    minus_products(Gp, G, Kx, G, n, n)
+    for i in range(n):
+        for j in range(p):
+            Gp[i, j] = 0.0
+        k = 0
+        while k + 4 <= n:
+            a0, a1, a2, a3 = Kx[i, k], Kx[i, k + 1], Kx[i, k + 2], Kx[i, k + 3]
+            for j in range(p):
+                Gp[i, j] = (
+                    ((Gp[i, j] + a0 * G[k, j]) + a1 * G[k + 1, j]) + a2 * G[k + 2, j]
+                ) + a3 * G[k + 3, j]
+            k += 4
+        if k + 2 <= n:
+            a0, a1 = Kx[i, k], Kx[i, k + 1]
+            for j in range(p):
+                Gp[i, j] = (Gp[i, j] + a0 * G[k, j]) + a1 * G[k + 1, j]
+            k += 2
+        if k < n:
+            a0 = Kx[i, k]
+            for j in range(p):
+                Gp[i, j] = Gp[i, j] + a0 * G[k, j]
+        for j in range(p):
+            Gp[i, j] = G[i, j] - Gp[i, j]
 
     # GP[i, j] = Σ_k Γ[i, k] Pθ[k, j] and (MATLAB form) GpP[i, j] = Σ_k Γ⁺[i, k] Pθ[k, j], k
     # ascending from 0.0; each pass over four rows of Pθ updates two output rows: rows i and
