@@ -280,7 +280,7 @@ def _step_block(
             for b in range(lanes):
                 O[oG + i * p + j, b] = T[tGp + i * p + j, b] - Pb[i * p + j, b]
 
-    # Px ← λx⁻¹ (Px − Kx Px), symmetrised with safeguards.
+    # Px ← λx⁻¹ (Px − Kx Px), symmetrised.
     for i in range(n):
         for j in range(n):
             r = oPx + i * n + j
@@ -476,7 +476,6 @@ def _step_plant(
     tv = tM + nn
     tr = tv + n
     tkte = tr + n
-    safe = C[4] != 0.0
     matlab = C[3] != 0.0
 
     for i in range(n):
@@ -859,7 +858,7 @@ def _step_plant(
         for j in range(p):
             Go[i, j] = Gp[i, j] - Psi[i, j]
 
-    # Px ← λx⁻¹ (Px − Kx Px), symmetrised with safeguards.
+    # Px ← λx⁻¹ (Px − Kx Px), symmetrised.
     inv_lx = 1.0 / C[0]
     for i in range(n):
         for j in range(n):
@@ -867,12 +866,11 @@ def _step_plant(
             for k in range(n):
                 acc += Kx[i, k] * X[sPx + k * n + j]
             O[oPx + i * n + j] = (X[sPx + i * n + j] - acc) * inv_lx
-    if safe:
-        for i in range(n):
-            for j in range(i + 1, n):
-                a = 0.5 * (O[oPx + i * n + j] + O[oPx + j * n + i])
-                O[oPx + i * n + j] = a
-                O[oPx + j * n + i] = a
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = 0.5 * (O[oPx + i * n + j] + O[oPx + j * n + i])
+            O[oPx + i * n + j] = a
+            O[oPx + j * n + i] = a
 
     # Pθ − Kθ S, and the traces (the diagonal of Kθ S formed on its own, by the same
     # operations).
@@ -889,49 +887,39 @@ def _step_plant(
     for i in range(p):
         trace_post += Po[i, i]
 
-    # Forgetting. Plain: ÷ λθ. Safeguards: information-budgeted forgetting and the trace cap.
+    # Information-budgeted forgetting and the trace cap (module docstring).
     lam_t = C[1]
-    if safe:
-        credit = X[scr]
-        if trace_prior > 0.0 and trace_removed > 0.0:
-            credit += trace_removed / trace_prior
-        credit = min(credit, 1.0)
-        want = 1.0 - lam_t
-        gate = 1.0
-        if want > 0.0:
-            gate = min(1.0, credit / want)
-            credit -= gate * want
-        inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
-        if trace_post > 0.0 and trace_post * inflate > C[2]:
-            inflate = C[2] / trace_post
-        new_credit = max(credit, 0.0)
-        O[ofg] = 1.0 / inflate
-    else:
-        inflate = 1.0 / lam_t
-        new_credit = X[scr]
-        O[ofg] = lam_t
-    if safe:
-        # ½ (Pθ[i, j] + Pθ[j, i]) · inflate for each pair i < j, two rows i at a time so
-        # that the partners Pθ[j, i], Pθ[j, i + 1] are adjacent.
-        for i in range(p):
-            Po[i, i] *= inflate
-        i = 0
-        while i + 1 < p:
-            a = 0.5 * (Po[i, i + 1] + Po[i + 1, i]) * inflate
-            Po[i, i + 1] = a
-            Po[i + 1, i] = a
-            for j in range(i + 2, p):
-                a0 = 0.5 * (Po[i, j] + Po[j, i]) * inflate
-                a1 = 0.5 * (Po[i + 1, j] + Po[j, i + 1]) * inflate
-                Po[i, j] = a0
-                Po[j, i] = a0
-                Po[i + 1, j] = a1
-                Po[j, i + 1] = a1
-            i += 2
-    else:
-        for i in range(p):
-            for j in range(p):
-                Po[i, j] *= inflate
+    credit = X[scr]
+    if trace_prior > 0.0 and trace_removed > 0.0:
+        credit += trace_removed / trace_prior
+    credit = min(credit, 1.0)
+    want = 1.0 - lam_t
+    gate = 1.0
+    if want > 0.0:
+        gate = min(1.0, credit / want)
+        credit -= gate * want
+    inflate = 1.0 + (1.0 / lam_t - 1.0) * gate
+    if trace_post > 0.0 and trace_post * inflate > C[2]:
+        inflate = C[2] / trace_post
+    new_credit = max(credit, 0.0)
+    O[ofg] = 1.0 / inflate
+    # ½ (Pθ[i, j] + Pθ[j, i]) · inflate for each pair i < j, two rows i at a time so
+    # that the partners Pθ[j, i], Pθ[j, i + 1] are adjacent.
+    for i in range(p):
+        Po[i, i] *= inflate
+    i = 0
+    while i + 1 < p:
+        a = 0.5 * (Po[i, i + 1] + Po[i + 1, i]) * inflate
+        Po[i, i + 1] = a
+        Po[i + 1, i] = a
+        for j in range(i + 2, p):
+            a0 = 0.5 * (Po[i, j] + Po[j, i]) * inflate
+            a1 = 0.5 * (Po[i + 1, j] + Po[j, i + 1]) * inflate
+            Po[i, j] = a0
+            Po[j, i] = a0
+            Po[i + 1, j] = a1
+            Po[j, i + 1] = a1
+        i += 2
     for i in range(p):
         d = Po[i, i]
         O[ostd + i] = np.sqrt(d) if d > 0.0 else 0.0
