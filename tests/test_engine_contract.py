@@ -1298,25 +1298,22 @@ def test_health_of_a_fresh_observer() -> None:
         assert report.P_theta_trace == pytest.approx(2.0 * p)
 
 
+def _lorenz_observer(lorenz: tuple[np.ndarray, np.ndarray, float], **options: Any
+                     ) -> WyNDAObserver:
+    Y, Psi, dt = lorenz
+    n, p = Psi.shape[1:]
+    return WyNDAObserver(
+        n, p, 1.0, 0.999, np.eye(n), 1e-3 / dt**2 * np.eye(p), 1e-2 * np.eye(n),
+        1e-1 * np.eye(n), Y[0], np.zeros(p), **options,
+    )
+
+
 @pytest.mark.parametrize("variant", ["paper", "matlab"])
 def test_health_after_a_lorenz_run_with_safeguards(
     lorenz: tuple[np.ndarray, np.ndarray, float], variant: str
 ) -> None:
-    Y, Psi, dt = lorenz
-    n, p = Psi.shape[1:]
-    observer = WyNDAObserver(
-        n,
-        p,
-        1.0,
-        0.999,
-        np.eye(n),
-        1e-3 / dt**2 * np.eye(p),
-        1e-2 * np.eye(n),
-        1e-1 * np.eye(n),
-        Y[0],
-        np.zeros(p),
-        variant=variant,  # type: ignore[arg-type]
-    )
+    Y, Psi, _ = lorenz
+    observer = _lorenz_observer(lorenz, variant=variant)
     history = observer.run(Y, Psi)
     report = observer.health()
     assert report.ok, report.problems
@@ -1330,21 +1327,8 @@ def test_health_after_a_lorenz_run_with_safeguards(
 def test_plain_recursion_reports_lambda_as_forgetting(
     lorenz: tuple[np.ndarray, np.ndarray, float],
 ) -> None:
-    Y, Psi, dt = lorenz
-    n, p = Psi.shape[1:]
-    observer = WyNDAObserver(
-        n,
-        p,
-        1.0,
-        0.999,
-        np.eye(n),
-        1e-3 / dt**2 * np.eye(p),
-        1e-2 * np.eye(n),
-        1e-1 * np.eye(n),
-        Y[0],
-        np.zeros(p),
-        safeguards=False,
-    )
+    Y, Psi, _ = lorenz
+    observer = _lorenz_observer(lorenz, safeguards=False)
     history = observer.run(Y[:100], Psi[:100])
     assert (history.forgetting == 0.999).all()
     assert observer.health().P_theta_trace_cap == math.inf  # no cap without safeguards
