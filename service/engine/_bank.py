@@ -168,6 +168,17 @@ class ObserverBank:
         self._states[slot] = observer._state
         self._configs[slot] = observer._cfg
 
+    def copy(self) -> ObserverBank:
+        """An independent bank in exactly this state (for a consistent checkpoint: copying the
+        arrays is a memcpy, so the caller can hold its lock for microseconds and serialise the
+        copy at leisure)."""
+        twin = ObserverBank.__new__(ObserverBank)
+        twin._layout, twin._offsets = self._layout, self._offsets
+        twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
+        twin._states, twin._configs = self._states.copy(), self._configs.copy()
+        twin._occupied, twin._free = self._occupied.copy(), list(self._free)
+        return twin
+
     def step(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray
              ) -> BankStepResult:
         """Step m distinct plants: row r of Y (m, n) and Psi (m, n, p) goes to ``slots[r]``."""

@@ -1,0 +1,490 @@
+"""The Zenoh shell around the fleet: `WyndaService` and `serve`.
+
+    devices ─put …/plant/<id>/sample─▶ subscriber callback ─append─▶ ingest queue (bounded)
+                                                                       │
+                  worker thread ◀─────────── drains micro-batches ─────┘
+                     │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
+                     ├─▶ put …/params (DROP), …/error (BLOCK)
+                     └─▶ every snapshot_interval_s: Fleet.checkpoint ─▶ writer thread ─▶ SQLite
+    queryables (register, model, control, stats) answer in Zenoh's threads, under the lock
+
+Threads and why:
+
+* Zenoh's callbacks only enqueue (the sample callback appends the Sample object to a deque: no
+  parsing, no Zenoh calls), so the network threads never wait on Python work.
+* One worker owns the hot path. Queries take the same lock, so a model reply is always a
+  consistent state between two micro-batches; the worker releases the lock between batches.
+* The writer serialises checkpoints and writes SQLite off the hot path; the lock is held only
+  while the banks are copied (a memcpy).
+
+Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
+message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next applied
+sample then shows the hole as a gap. The queue never blocks Zenoh's threads.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any, Final
+
+import zenoh
+
+from schemas import codec, keys
+from schemas.codec import Format
+from schemas.errors import InvalidArgumentError, SchemaError
+from schemas.keys import PlantTopic
+from schemas.messages import ControlReply, ErrorReport, Message, PlantSpec, ServiceStats
+from service._errors import ServiceError, StoreError
+from service._fleet import (
+    Checkpoint,
+    Fleet,
+    FleetFullError,
+    IngestResult,
+    SpecConflictError,
+    UnknownPlantError,
+    report_for,
+)
+from service._settings import ServiceSettings, zenoh_config
+from service._store import PlantRecord, Store
+
+__all__ = ["WyndaService", "serve"]
+
+log = logging.getLogger("wynda.service")
+
+_PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
+_SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
+_STOP: Final = object()
+
+
+def _reply_format(query: zenoh.Query) -> Format:
+    """``?format=json|msgpack`` wins; otherwise the request payload's encoding; msgpack."""
+    wanted = query.parameters.get("format")
+    if wanted in ("json", "msgpack"):
+        return "json" if wanted == "json" else "msgpack"
+    encoding = query.encoding
+    if query.payload is not None and encoding is not None:
+        try:
+            return codec.format_of(str(encoding))
+        except SchemaError:
+            pass
+    return "msgpack"
+
+
+def _plant_of(key: str, topic_suffix: str) -> str:
+    """The plant id of a concrete ``wynda/@v1/plant/<id>/…`` key."""
+    return key[len(_PLANT_PREFIX) : len(key) - len(topic_suffix)]
+
+
+class _Counters:
+    """Service-wide counters (read by the stats query and the throughput log)."""
+
+    def __init__(self) -> None:
+        self.received = self.applied = self.rejected = self.duplicates = self.gaps = 0
+        self.params = self.alerts = self.errors = 0
+
+    def add(self, result: IngestResult) -> None:
+        self.received += result.received
+        self.applied += result.applied
+        self.rejected += result.rejected
+        self.duplicates += result.duplicates
+        self.gaps += result.gaps
+
+
+class WyndaService:
+    """One wynda service instance: a Zenoh session, a fleet of observers and its store.
+
+    ``start()`` opens the store (restoring every plant), the Zenoh session, the subscriber,
+    the queryables and the liveliness token, and starts the worker and writer threads.
+    ``stop()`` stops ingest, applies what is queued, writes a final checkpoint, undeclares
+    everything and closes the session and the store. Also a context manager.
+
+    Raises:
+        StoreError: from ``start()``, when the data directory holds a corrupt or foreign
+            database (it is left untouched).
+    """
+
+    def __init__(self, settings: ServiceSettings | None = None) -> None:
+        self.settings = settings or ServiceSettings()
+        s = self.settings
+        self.fleet = Fleet(max_plants=s.max_plants, error_reports_per_s=s.error_reports_per_s,
+                           error_burst=s.error_burst)
+        self.counters = _Counters()
+        self._lock = threading.Lock()
+        self._queue: collections.deque[Any] = collections.deque()
+        self._capacity = s.queue_size
+        self._dropped = 0
+        self._idle = False
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._writes: queue.Queue[Any] = queue.Queue()
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._store: Store | None = None
+        self._started = 0.0
+        self._zid = ""
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    @property
+    def zid(self) -> str:
+        """The Zenoh id of the service's session (hex), once started."""
+        return self._zid
+
+    def __enter__(self) -> WyndaService:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        s = self.settings
+        self._store = Store.open(Path(s.data_dir))
+        try:
+            restored = self._restore(self._store.load())
+            self._session = zenoh.open(zenoh_config(s))
+        except BaseException:
+            self._store.close()
+            raise
+        session = self._session
+        self._zid = str(session.info.zid())
+        self._started = time.monotonic()
+        self._declared = [
+            session.declare_subscriber(keys.plant_wildcard(PlantTopic.SAMPLE),
+                                       self._on_sample),
+            session.declare_queryable(keys.plant_wildcard(PlantTopic.REGISTER),
+                                      self._on_register),
+            session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL), self._on_model),
+            session.declare_queryable(f"{keys.PREFIX}/plant/*/control/*", self._on_control),
+            session.declare_queryable(keys.stats_key(self._zid), self._on_stats),
+            session.liveliness().declare_token(keys.liveliness_key(self._zid)),
+        ]
+        self._threads = [
+            threading.Thread(target=self._work, name="wynda-worker", daemon=True),
+            threading.Thread(target=self._write, name="wynda-writer", daemon=True),
+        ]
+        for thread in self._threads:
+            thread.start()
+        log.info("wynda service %s: zenoh %s, listening on %s, connecting to %s; data %s; "
+                 "%d plants restored", self._zid, s.zenoh_mode, ", ".join(s.listen) or "-",
+                 ", ".join(s.connect) or "-", self._store.path, restored)
+
+    def _restore(self, records: list[PlantRecord]) -> int:
+        for record in records:
+            try:
+                self.fleet.restore(record)
+            except InvalidArgumentError as exc:
+                assert self._store is not None
+                raise StoreError(self._store.path,
+                                 f"plant {record.plant_id!r} cannot be restored: {exc}") from exc
+        return len(records)
+
+    def stop(self) -> None:
+        """Stop cleanly: no new samples, drain the queue, final checkpoint, close."""
+        if self._session is None:
+            return
+        session, self._session = self._session, None
+        for entity in self._declared[:1]:  # the subscriber first: nothing new comes in
+            entity.undeclare()
+        self._stopping.set()
+        self._wake.set()
+        worker, writer = self._threads
+        worker.join()
+        with self._lock:
+            final = self.fleet.checkpoint()
+        self._writes.put(final)
+        self._writes.put(_STOP)
+        writer.join()
+        for entity in self._declared[1:]:
+            entity.undeclare()
+        self._declared = []
+        session.close()
+        assert self._store is not None
+        self._store.close()
+        log.info("wynda service %s stopped: %d plants saved, %d samples applied",
+                 self._zid, len(final), self.counters.applied)
+
+    # --- ingest -----------------------------------------------------------------------------
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: enqueue, nothing else (a full queue drops and counts)."""
+        if len(self._queue) >= self._capacity:
+            self._dropped += 1
+            return
+        self._queue.append(sample)
+        if self._idle:
+            self._idle = False
+            self._wake.set()
+
+    def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
+        popleft, messages = self._queue.popleft, []
+        append = messages.append
+        prefix, suffix = len(_PLANT_PREFIX), len(_SAMPLE_SUFFIX)
+        for _ in range(min(limit, len(self._queue))):
+            sample = popleft()
+            key = str(sample.key_expr)
+            append((key[prefix : len(key) - suffix], sample.payload.to_bytes(),
+                    str(sample.encoding)))
+        return messages
+
+    def _work(self) -> None:
+        s = self.settings
+        wait = s.batch_wait_ms / 1000.0
+        checkpoint_due = time.monotonic() + s.snapshot_interval_s
+        log_due = time.monotonic() + s.stats_interval_s
+        last_log = (time.monotonic(), 0, 0)
+        while True:
+            if not self._queue:
+                if self._stopping.is_set():
+                    break
+                self._idle = True
+                if not self._queue:
+                    self._wake.wait(wait)
+                self._wake.clear()
+                self._idle = False
+            messages = self._drain(s.batch_max)
+            now = time.monotonic()
+            if messages:
+                with self._lock:
+                    try:
+                        result = self.fleet.ingest(messages, now)
+                    except Exception:  # a bug must not kill the service's only worker
+                        log.exception("ingest of %d messages failed", len(messages))
+                        result = IngestResult(received=len(messages),
+                                              rejected=len(messages))
+                    self.counters.add(result)
+                self._publish(result)
+            if now >= checkpoint_due:
+                checkpoint_due = now + s.snapshot_interval_s
+                with self._lock:
+                    self._writes.put(self.fleet.checkpoint(dirty_only=True))
+            if now >= log_due:
+                log_due = now + s.stats_interval_s
+                t0, received0, applied0 = last_log
+                span = max(now - t0, 1e-9)
+                c = self.counters
+                log.info("throughput: %.0f samples/s received, %.0f applied; %d plants; "
+                         "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps",
+                         (c.received - received0) / span, (c.applied - applied0) / span,
+                         len(self.fleet), len(self._queue), self._capacity, self._dropped,
+                         c.rejected, c.duplicates, c.gaps)
+                last_log = (now, c.received, c.applied)
+
+    def _publish(self, result: IngestResult) -> None:
+        session = self._session
+        if session is None:
+            return
+        out = result.out
+        for plant_id, payload in out.params:
+            session.put(f"{_PLANT_PREFIX}{plant_id}/params", payload,
+                        encoding=codec.MSGPACK_ENCODING,
+                        congestion_control=zenoh.CongestionControl.DROP)
+        for plant_id, report in out.errors:
+            self._put_error(plant_id, report)
+        self.counters.params += len(out.params)
+
+    def _put_error(self, plant_id: str, report: ErrorReport) -> None:
+        session = self._session
+        if session is None:
+            return
+        try:
+            key = keys.plant_key(plant_id, PlantTopic.ERROR)
+        except InvalidArgumentError:
+            return  # an id that is no key chunk cannot be answered on a key
+        session.put(key, codec.encode(report), encoding=codec.MSGPACK_ENCODING,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+        self.counters.errors += 1
+
+    # --- persistence ------------------------------------------------------------------------
+
+    def _write(self) -> None:
+        """Writer thread: serialise checkpoints and deletions into SQLite, in order."""
+        store = self._store
+        assert store is not None
+        while True:
+            job = self._writes.get()
+            if job is _STOP:
+                return
+            try:
+                if isinstance(job, Checkpoint):
+                    if len(job):
+                        store.save(job.records())
+                elif isinstance(job, str):
+                    store.delete(job)
+            except (StoreError, OSError) as exc:
+                log.error("store write failed (will retry with the next checkpoint): %s", exc)
+
+    # --- queries ----------------------------------------------------------------------------
+
+    def _answer(self, query: zenoh.Query, key: str, message: Message, fmt: Format) -> None:
+        query.reply(key, codec.encode(message, fmt), encoding=codec.encoding_for(fmt))
+
+    def _refuse(self, query: zenoh.Query, report: ErrorReport, fmt: Format) -> None:
+        query.reply_err(codec.encode(report, fmt), encoding=codec.encoding_for(fmt))
+
+    def _guarded(self, name: str, handler: Callable[[zenoh.Query, Format], None],
+                 query: zenoh.Query) -> None:
+        """Run a query handler; anything unexpected becomes an ``internal`` ErrorReport."""
+        with query:
+            fmt = _reply_format(query)
+            try:
+                handler(query, fmt)
+            except Exception as exc:  # the service must answer and keep running
+                log.exception("%s query on %s failed", name, query.key_expr)
+                self._refuse(query, ErrorReport(code="internal", message=str(exc)[:4000]), fmt)
+
+    def _on_register(self, query: zenoh.Query) -> None:
+        self._guarded("register", self._register, query)
+
+    def _register(self, query: zenoh.Query, fmt: Format) -> None:
+        key = str(query.key_expr)
+        plant_id = _plant_of(key, "/" + PlantTopic.REGISTER.value)
+        try:
+            keys.validate_plant_id(plant_id)
+        except InvalidArgumentError as exc:
+            self._refuse(query, report_for(exc, None, code="bad_payload"), fmt)
+            return
+        payload = query.payload
+        encoding = str(query.encoding) if query.encoding is not None else ""
+        try:
+            if payload is None:
+                raise SchemaError("<payload>", "a PlantSpec", "no payload")
+            spec = codec.decode(payload.to_bytes(), encoding or codec.MSGPACK_ENCODING,
+                                PlantSpec)
+        except SchemaError as exc:
+            self._refuse(query, report_for(exc, plant_id), fmt)
+            return
+        replace = (query.parameters.get("replace") or "").lower() in ("true", "1", "yes")
+        with self._lock:
+            try:
+                outcome = self.fleet.register(plant_id, spec, replace=replace)
+            except SpecConflictError as exc:
+                self._refuse(query, report_for(exc, plant_id, code="spec_conflict"), fmt)
+                return
+            except FleetFullError as exc:
+                self._refuse(query, report_for(exc, plant_id, code="over_limit"), fmt)
+                return
+            snapshot = self.fleet.model(plant_id)
+            if outcome.created:
+                self._writes.put(self.fleet.checkpoint(dirty_only=True))
+        if outcome.created:
+            log.info("registered %s: n=%d p=%d m=%d dt=%g%s%s", plant_id, spec.n, spec.p, spec.m,
+                     spec.dt, " (library)" if spec.library is not None else "",
+                     f" replacing the previous spec, epoch {snapshot.epoch}"
+                     if outcome.replaced else "")
+        self._answer(query, key, snapshot, fmt)
+
+    def _on_model(self, query: zenoh.Query) -> None:
+        self._guarded("model", self._model, query)
+
+    def _model(self, query: zenoh.Query, fmt: Format) -> None:
+        key = str(query.key_expr)
+        plant_id = _plant_of(key, "/" + PlantTopic.MODEL.value)
+        if keys.PLANT_ID_PATTERN.fullmatch(plant_id) is not None:
+            with self._lock:
+                try:
+                    snapshot = self.fleet.model(plant_id)
+                except UnknownPlantError as exc:
+                    snapshot = None
+                    report = report_for(exc, plant_id, code="unknown_plant")
+            if snapshot is None:
+                self._refuse(query, report, fmt)
+            else:
+                self._answer(query, key, snapshot, fmt)
+            return
+        # A wildcard: one reply per registered plant whose model key matches.
+        wanted = query.key_expr
+        everyone = key == keys.plant_wildcard(PlantTopic.MODEL)
+        with self._lock:
+            ids = [pid for pid in sorted(self.fleet.plants)
+                   if everyone or wanted.intersects(
+                       zenoh.KeyExpr(keys.plant_key(pid, PlantTopic.MODEL)))]
+            snapshots = [self.fleet.model(pid) for pid in ids]
+        for snapshot in snapshots:
+            self._answer(query, keys.plant_key(snapshot.plant_id, PlantTopic.MODEL), snapshot,
+                         fmt)
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        self._guarded("control", self._control, query)
+
+    def _control(self, query: zenoh.Query, fmt: Format) -> None:
+        key = str(query.key_expr)
+        try:
+            parsed = keys.parse_key(key)
+            if parsed.kind is not keys.KeyKind.CONTROL or parsed.plant_id is None:
+                raise InvalidArgumentError("key", "a control key of one plant", key[:120])
+        except InvalidArgumentError as exc:
+            self._refuse(query, report_for(exc, None, code="bad_payload"), fmt)
+            return
+        plant_id, verb = parsed.plant_id, parsed.verb
+        with self._lock:
+            try:
+                if verb == "reset":
+                    plant = self.fleet.reset(plant_id)
+                    epoch = plant.epoch
+                    self._writes.put(self.fleet.checkpoint(dirty_only=True))
+                else:
+                    epoch = self.fleet.unregister(plant_id).epoch
+                    self._writes.put(plant_id)
+            except UnknownPlantError as exc:
+                self._refuse(query, report_for(exc, plant_id, code="unknown_plant"), fmt)
+                return
+        log.info("%s %s (epoch %d)", "reset" if verb == "reset" else "unregistered", plant_id,
+                 epoch)
+        self._answer(query, key, ControlReply(plant_id=plant_id, verb=verb, epoch=epoch), fmt)
+
+    def _on_stats(self, query: zenoh.Query) -> None:
+        self._guarded("stats", self._stats, query)
+
+    def stats(self) -> ServiceStats:
+        """The service's counters now."""
+        c = self.counters
+        with self._lock:
+            plants = len(self.fleet)
+            unknown = self.fleet.unknown_rejected
+        return ServiceStats(
+            zid=self._zid or "0", uptime_s=max(0.0, time.monotonic() - self._started),
+            plants=plants, samples_received=c.received + self._dropped,
+            samples_applied=c.applied, samples_rejected=c.rejected, duplicates=c.duplicates,
+            gaps=c.gaps, unrecovered=c.gaps, queue_depth=len(self._queue),
+            queue_capacity=self._capacity, queue_dropped=self._dropped,
+            params_published=c.params, alerts_published=c.alerts,
+            errors_published=c.errors + 0 * unknown,
+        )
+
+    def _stats(self, query: zenoh.Query, fmt: Format) -> None:
+        self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
+
+
+def serve(settings: ServiceSettings) -> int:
+    """Run a service until SIGINT or SIGTERM; 0 on a clean stop, 1 if it cannot start."""
+    service = WyndaService(settings)
+    try:
+        service.start()
+    except (ServiceError, zenoh.ZError) as exc:
+        log.error("cannot start: %s", exc)
+        return 1
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -1,0 +1,792 @@
+"""The fleet: every registered plant, its observer and its bookkeeping, and the ingest pipeline
+that turns a micro-batch of raw sample messages into observer steps.
+
+Pure logic: no Zenoh, no threads, no clock (the caller passes ``now``), no files. The Zenoh shell
+(`_app.py`) owns one `Fleet`, calls it from one thread at a time (under its lock) and publishes
+what it returns. That keeps every rule of the protocol (PROTOCOL.md "Ordering and sequence
+numbers", "Errors") testable without a network.
+
+Plants of one shape (n, p) live in one `ObserverBank`. Per-plant numbers the hot path touches
+(watermark, publish schedule, counters, last outputs) are numpy arrays indexed by bank slot, so a
+micro-batch of thousands of samples is bookkept with a handful of array operations instead of a
+Python loop per sample.
+
+Ingest of one micro-batch (`Fleet.ingest`):
+
+1. look up each message's plant (unknown → ``unknown_plant``);
+2. decode: single Samples in our canonical byte form are decoded together per layout
+   (`schemas.decode_canonical_samples`); anything else goes through the per-message fast path
+   (`schemas.decode_samples_fast`), whose verdicts equal the pydantic models';
+3. order: per plant, rows keep their arrival order; a row is applied only if its seq exceeds
+   every seq before it (the last applied one and those earlier in the batch): smaller or equal
+   ones are duplicates, dropped and counted; jumps are counted as gaps;
+4. Ψ: built server-side from y and u for plants with a library, one `psi_batch` per
+   (library, dt);
+5. step: in rounds — round r steps the r-th applied row of every plant in one bank call, so a
+   plant's samples are applied in order while plants are stepped side by side;
+6. publish: a ParamUpdate for each plant whose schedule (every k-th sample, at most f Hz) is
+   due, from its last applied row.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+
+from schemas import codec
+from schemas.codec import SampleLayout, decode_samples_fast
+from schemas.errors import InvalidArgumentError, SchemaError
+from schemas.keys import validate_plant_id
+from schemas.library import CandidateLibrary
+from schemas.messages import (
+    ErrorCode,
+    ErrorReport,
+    HealthSummary,
+    ModelSnapshot,
+    ParamUpdate,
+    PlantSpec,
+)
+from service._store import PlantRecord
+from service.engine import NumericalError, ObserverBank, SnapshotError, WyNDAObserver
+
+__all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome", "observer_from_spec"]
+
+_NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
+_UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
+
+
+def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAObserver:
+    """A fresh observer for `spec`; `x0` stands in for ``spec.x0`` when that is None (the
+    service uses the plant's first measurement, as the author's examples do)."""
+    n, p = spec.n, spec.p
+    if spec.x0 is not None:
+        x_start = spec.x0
+    elif x0 is not None:
+        x_start = x0
+    else:
+        x_start = np.zeros(n)
+    theta0 = spec.theta0 if spec.theta0 is not None else np.zeros(p)
+    return WyNDAObserver(
+        n, p, spec.lambda_x, spec.lambda_theta, spec.matrix("P_x0"), spec.matrix("P_theta0"),
+        spec.matrix("R_x"), spec.matrix("R_theta"), x_start, theta0, variant=spec.variant,
+        safeguards=spec.safeguards, P_theta_trace_cap=spec.P_theta_trace_cap,
+    )
+
+
+def error_code(exc: InvalidArgumentError) -> ErrorCode:
+    """The protocol's error code for a refused payload or spec (PROTOCOL.md "Error codes")."""
+    expected = exc.expected
+    if "finite" in expected:
+        return "not_finite"
+    if "bytes" in expected and "at most" in expected:
+        return "over_limit"
+    if exc.argument in ("<payload>", "<message>"):
+        return "bad_payload"
+    if expected.startswith("shape") or "(the plant has" in expected:
+        return "bad_shape"
+    if "at most" in expected or "limit" in expected:
+        return "over_limit"
+    return "bad_payload"
+
+
+def report_for(exc: InvalidArgumentError, plant_id: str | None, seq: int | None = None,
+               code: ErrorCode | None = None) -> ErrorReport:
+    """An ErrorReport carrying the error's field, expected and received."""
+    return ErrorReport(
+        code=code or error_code(exc), message=str(exc)[:4000], plant_id=plant_id,
+        field=exc.argument[:4000], expected=exc.expected[:4000], received=exc.received[:4000],
+        seq=seq,
+    )
+
+
+class _TokenBucket:
+    """`rate` reports per second with bursts of `burst`; says when suppression starts."""
+
+    __slots__ = ("stamp", "suppressed", "tokens")
+
+    def __init__(self, burst: float, now: float) -> None:
+        self.tokens = burst
+        self.stamp = now
+        self.suppressed = 0
+
+    def take(self, rate: float, burst: float, now: float) -> bool:
+        self.tokens = min(burst, self.tokens + (now - self.stamp) * rate)
+        self.stamp = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        self.suppressed += 1
+        return False
+
+
+@dataclass(slots=True)
+class Plant:
+    """One registered plant: what rarely changes lives here, what every sample touches lives
+    in its `_Group`'s arrays at index `slot`."""
+
+    plant_id: str
+    spec: PlantSpec
+    spec_key: bytes  # the spec's canonical JSON: "the same spec" means equal bytes
+    layout: SampleLayout
+    group: _Group
+    slot: int
+    epoch: int = 0
+    rejected: int = 0
+    limiter: _TokenBucket | None = None
+
+    @property
+    def library(self) -> CandidateLibrary | None:
+        return self.spec.library
+
+
+class _Group:
+    """The plants of one shape (n, p): a bank and per-slot arrays."""
+
+    def __init__(self, n: int, p: int) -> None:
+        self.n, self.p = n, p
+        self.bank = ObserverBank(n, p, capacity=64)
+        self.plants: dict[int, Plant] = {}
+        cap = self.bank.capacity
+        self.last_seq = np.full(cap, _NO_SEQ, dtype=np.int64)
+        self.applied = np.zeros(cap, dtype=np.int64)
+        self.duplicates = np.zeros(cap, dtype=np.int64)
+        self.gaps = np.zeros(cap, dtype=np.int64)
+        self.since_publish = np.zeros(cap, dtype=np.int64)
+        self.last_publish = np.full(cap, -math.inf)
+        self.every = np.ones(cap, dtype=np.int64)
+        self.min_interval = np.zeros(cap)
+        self.awaiting_x0 = np.zeros(cap, dtype=bool)
+        self.psi_group = np.full(cap, -1, dtype=np.int64)  # -1: the device sends Ψ
+        self.t = np.zeros(cap)
+        self.x_hat = np.zeros((cap, n))
+        self.theta = np.zeros((cap, p))
+        self.theta_std = np.zeros((cap, p))
+        self.innovation = np.zeros((cap, n))
+        self.nis = np.zeros(cap)
+
+    _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps", "since_publish",
+                      "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
+                      "x_hat", "theta", "theta_std", "innovation", "nis")
+
+    def _fit(self) -> None:
+        """Grow the per-slot arrays to the bank's capacity (the bank doubles when full)."""
+        cap = self.bank.capacity
+        if self.last_seq.shape[0] >= cap:
+            return
+        for name in self._ARRAYS:
+            old = getattr(self, name)
+            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+    def add(self, observer: WyNDAObserver) -> int:
+        slot = self.bank.add(observer)
+        self._fit()
+        return slot
+
+    def clear_slot(self, slot: int) -> None:
+        self.last_seq[slot] = _NO_SEQ
+        for name in ("applied", "duplicates", "gaps", "since_publish", "t", "x_hat",
+                     "theta", "theta_std", "innovation", "nis"):
+            getattr(self, name)[slot] = 0
+        self.last_publish[slot] = -math.inf
+        self.awaiting_x0[slot] = False
+        self.psi_group[slot] = -1
+
+
+@dataclass(slots=True)
+class Outgoing:
+    """What one ingest round asks the shell to publish: (plant id, payload) pairs."""
+
+    params: list[tuple[str, bytes]] = field(default_factory=list)
+    errors: list[tuple[str, ErrorReport]] = field(default_factory=list)
+
+
+@dataclass(slots=True)
+class IngestResult:
+    """The counts of one micro-batch and what to publish."""
+
+    received: int = 0
+    applied: int = 0
+    rejected: int = 0
+    duplicates: int = 0
+    gaps: int = 0
+    out: Outgoing = field(default_factory=Outgoing)
+
+
+@dataclass(frozen=True, slots=True)
+class RegisterOutcome:
+    plant: Plant
+    created: bool  # False: the same spec was registered already (nothing changed)
+    replaced: bool  # True: a different spec replaced the plant's (new epoch)
+
+
+class SpecConflictError(InvalidArgumentError):
+    """A register with a spec different from the registered one, without replace."""
+
+
+class FleetFullError(InvalidArgumentError):
+    """The service already holds its maximum number of plants."""
+
+
+class UnknownPlantError(InvalidArgumentError):
+    """No plant of that id is registered."""
+
+
+@dataclass(slots=True)
+class _Rows:
+    """Decoded rows of one shape group, in arrival order."""
+
+    slots: list[int] = field(default_factory=list)
+    seq: list[np.ndarray] = field(default_factory=list)
+    t: list[np.ndarray] = field(default_factory=list)
+    y: list[np.ndarray] = field(default_factory=list)
+    u: list[np.ndarray | None] = field(default_factory=list)
+    psi: list[np.ndarray | None] = field(default_factory=list)
+    counts: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
+class _Entry:
+    plant_id: str
+    spec: PlantSpec
+    epoch: int
+    last_seq: int | None
+    counters: dict[str, int]
+    bank: ObserverBank  # a copy, shared by the entries of one shape
+    slot: int
+
+
+@dataclass(frozen=True, slots=True)
+class Checkpoint:
+    """Copies of plants' states taken at one instant (see `Fleet.checkpoint`)."""
+
+    entries: list[_Entry]
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def records(self) -> list[PlantRecord]:
+        """The PlantRecords to store (serialises each observer: call outside any lock)."""
+        return [
+            PlantRecord(e.plant_id, e.spec, e.epoch, e.last_seq, e.counters,
+                        e.bank.get(e.slot).snapshot())
+            for e in self.entries
+        ]
+
+
+class Fleet:
+    """All plants of one service instance. Not thread-safe: one caller at a time."""
+
+    def __init__(self, *, max_plants: int = 100_000, error_reports_per_s: float = 2.0,
+                 error_burst: int = 5) -> None:
+        self.max_plants = max_plants
+        self.error_rate = error_reports_per_s
+        self.error_burst = float(error_burst)
+        self.plants: dict[str, Plant] = {}
+        self.groups: dict[tuple[int, int], _Group] = {}
+        self._psi_groups: dict[tuple[bytes, float], int] = {}
+        self._psi_libs: list[tuple[CandidateLibrary, float]] = []
+        self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
+        self.unknown_rejected = 0
+        self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
+
+    # --- registry ---------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.plants)
+
+    def __contains__(self, plant_id: object) -> bool:
+        return plant_id in self.plants
+
+    def get(self, plant_id: str) -> Plant:
+        plant = self.plants.get(plant_id)
+        if plant is None:
+            raise UnknownPlantError("plant_id", "a registered plant", repr(plant_id)[:140])
+        return plant
+
+    def register(self, plant_id: str, spec: PlantSpec, *, replace: bool = False
+                 ) -> RegisterOutcome:
+        """Create a plant, or keep it (same spec), or replace it (``replace=True``).
+
+        Raises:
+            InvalidArgumentError: a bad plant id. SpecConflictError: a different spec without
+            `replace`. FleetFullError: `max_plants` reached. Nothing changes on any of them.
+        """
+        validate_plant_id(plant_id)
+        spec_key = codec.encode(spec, "json")
+        existing = self.plants.get(plant_id)
+        if existing is not None:
+            if existing.spec_key == spec_key:
+                return RegisterOutcome(existing, created=False, replaced=False)
+            if not replace:
+                raise SpecConflictError(
+                    "spec", "the registered spec (or register with replace=true)",
+                    "a different spec",
+                )
+            epoch = existing.epoch + 1
+            watermark = int(existing.group.last_seq[existing.slot])
+            self._remove(existing)
+            plant = self._create(plant_id, spec, spec_key, epoch)
+            plant.group.last_seq[plant.slot] = watermark  # epochs do not restart seq (rule 5)
+            return RegisterOutcome(plant, created=True, replaced=True)
+        if len(self.plants) >= self.max_plants:
+            raise FleetFullError("plants", f"at most {self.max_plants} registered plants",
+                                 f"{len(self.plants)} registered")
+        return RegisterOutcome(self._create(plant_id, spec, spec_key, 0), created=True,
+                               replaced=False)
+
+    def _create(self, plant_id: str, spec: PlantSpec, spec_key: bytes, epoch: int) -> Plant:
+        group = self.groups.get((spec.n, spec.p))
+        if group is None:
+            group = self.groups[(spec.n, spec.p)] = _Group(spec.n, spec.p)
+        slot = group.add(observer_from_spec(spec))
+        plant = Plant(plant_id, spec, spec_key, SampleLayout.of(spec), group, slot, epoch)
+        self._configure_slot(plant)
+        group.plants[slot] = plant
+        self.plants[plant_id] = plant
+        self.dirty.add(plant_id)
+        return plant
+
+    def _configure_slot(self, plant: Plant) -> None:
+        group, slot, spec = plant.group, plant.slot, plant.spec
+        group.clear_slot(slot)
+        group.every[slot] = spec.publish.every
+        rate = spec.publish.max_rate_hz
+        group.min_interval[slot] = 0.0 if rate is None else 1.0 / rate
+        group.awaiting_x0[slot] = spec.x0 is None
+        if spec.library is not None:
+            key = (spec.library.model_dump_json().encode(), spec.dt)
+            gid = self._psi_groups.get(key)
+            if gid is None:
+                gid = self._psi_groups[key] = len(self._psi_libs)
+                self._psi_libs.append((spec.library, spec.dt))
+            group.psi_group[slot] = gid
+
+    def _remove(self, plant: Plant) -> None:
+        group = plant.group
+        group.bank.remove(plant.slot)
+        group.clear_slot(plant.slot)
+        del group.plants[plant.slot]
+        del self.plants[plant.plant_id]
+
+    def unregister(self, plant_id: str) -> Plant:
+        """Forget a plant (UnknownPlantError if it is not registered)."""
+        plant = self.get(plant_id)
+        self._remove(plant)
+        self.dirty.discard(plant_id)
+        return plant
+
+    def reset(self, plant_id: str) -> Plant:
+        """Start the plant's observer afresh in a new epoch; the seq watermark and the
+        counters stay (PROTOCOL.md rule 5)."""
+        plant = self.get(plant_id)
+        group, slot = plant.group, plant.slot
+        group.bank.set(slot, observer_from_spec(plant.spec))
+        group.awaiting_x0[slot] = plant.spec.x0 is None
+        group.since_publish[slot] = 0
+        plant.epoch += 1
+        self.dirty.add(plant_id)
+        return plant
+
+    def observer(self, plant_id: str) -> WyNDAObserver:
+        """A copy of the plant's observer."""
+        plant = self.get(plant_id)
+        return plant.group.bank.get(plant.slot)
+
+    def last_seq(self, plant: Plant) -> int | None:
+        seq = int(plant.group.last_seq[plant.slot])
+        return None if seq == _NO_SEQ else seq
+
+    def model(self, plant_id: str) -> ModelSnapshot:
+        """Everything known about one plant, as the ModelSnapshot message."""
+        plant = self.get(plant_id)
+        group, slot, spec = plant.group, plant.slot, plant.spec
+        observer = group.bank.get(slot)
+        theta = observer.theta_hat
+        health = observer.health()
+        lib = spec.library
+        names = list(lib.qualified_names) if lib is not None else [
+            f"theta[{i}]" for i in range(spec.p)
+        ]
+        equations = list(lib.equations_text(theta)) if lib is not None else []
+        x_hat = group.x_hat[slot].copy() if group.applied[slot] else observer.x_pred
+        return ModelSnapshot(
+            plant_id=plant.plant_id, epoch=plant.epoch, spec=spec, theta=theta,
+            theta_std=observer.theta_std, x_hat=x_hat, term_names=names, equations=equations,
+            last_seq=self.last_seq(plant), samples_applied=int(group.applied[slot]),
+            duplicates=int(group.duplicates[slot]), gaps=int(group.gaps[slot]),
+            unrecovered=int(group.gaps[slot]), rejected=plant.rejected,
+            health=HealthSummary(ok=health.ok, problems=list(health.problems)[:64]),
+        )
+
+    # --- persistence ------------------------------------------------------------------------
+
+    def checkpoint(self, *, dirty_only: bool = False) -> Checkpoint:
+        """A consistent copy of every plant (or of those changed since the last checkpoint),
+        cheap enough to take under the service's lock: banks are copied as arrays, and the
+        PlantRecords are built later, outside the lock, by `Checkpoint.records`."""
+        ids = sorted(self.dirty) if dirty_only else sorted(self.plants)
+        self.dirty.clear()
+        banks: dict[int, ObserverBank] = {}
+        entries: list[_Entry] = []
+        for plant_id in ids:
+            plant = self.plants.get(plant_id)
+            if plant is None:
+                continue
+            group, slot = plant.group, plant.slot
+            bank = banks.get(id(group))
+            if bank is None:
+                bank = banks[id(group)] = group.bank.copy()
+            counters = {
+                "samples_applied": int(group.applied[slot]),
+                "duplicates": int(group.duplicates[slot]),
+                "gaps": int(group.gaps[slot]),
+                "rejected": plant.rejected,
+                "awaiting_x0": int(group.awaiting_x0[slot]),
+            }
+            entries.append(_Entry(plant_id, plant.spec, plant.epoch, self.last_seq(plant),
+                                  counters, bank, slot))
+        return Checkpoint(entries)
+
+    def restore(self, record: PlantRecord) -> Plant:
+        """Re-create a plant from its stored record (at startup)."""
+        spec_key = codec.encode(record.spec, "json")
+        plant = self._create(record.plant_id, record.spec, spec_key, record.epoch)
+        group, slot = plant.group, plant.slot
+        try:
+            group.bank.set(slot, WyNDAObserver.from_snapshot(record.observer))
+        except (SnapshotError, InvalidArgumentError):
+            self._remove(plant)
+            raise
+        counters = record.counters
+        group.last_seq[slot] = _NO_SEQ if record.last_seq is None else record.last_seq
+        group.applied[slot] = counters.get("samples_applied", 0)
+        group.duplicates[slot] = counters.get("duplicates", 0)
+        group.gaps[slot] = counters.get("gaps", 0)
+        group.awaiting_x0[slot] = bool(counters.get("awaiting_x0", 0))
+        plant.rejected = counters.get("rejected", 0)
+        self.dirty.discard(record.plant_id)
+        return plant
+
+    # --- errors -----------------------------------------------------------------------------
+
+    def _reject(self, plant: Plant | None, plant_id: str, report: ErrorReport, now: float,
+                out: Outgoing) -> None:
+        """Count a rejected message and queue its report unless the plant's rate is spent."""
+        if plant is not None:
+            plant.rejected += 1
+            self.dirty.add(plant.plant_id)
+            if plant.limiter is None:
+                plant.limiter = _TokenBucket(self.error_burst, now)
+            limiter = plant.limiter
+        else:
+            self.unknown_rejected += 1
+            found = self._unknown.get(plant_id)
+            if found is None:
+                if len(self._unknown) >= _UNKNOWN_LIMITER_SIZE:
+                    self._unknown.popitem(last=False)
+                found = self._unknown[plant_id] = _TokenBucket(self.error_burst, now)
+            limiter = found
+        before = limiter.suppressed
+        if limiter.take(self.error_rate, self.error_burst, now):
+            limiter.suppressed = 0
+            out.errors.append((plant_id, report))
+        elif before == 0:
+            out.errors.append((plant_id, ErrorReport(
+                code="rate_limited", plant_id=plant_id if plant is not None else None,
+                message=f"more than {self.error_rate:g} error reports/s for this plant: "
+                        "further reports are suppressed for a while (every rejected sample "
+                        "is still counted in the model's 'rejected')",
+            )))
+
+    # --- ingest -----------------------------------------------------------------------------
+
+    def ingest(self, messages: Sequence[tuple[str, bytes, str]], now: float) -> IngestResult:
+        """Apply a micro-batch of ``(plant_id, payload, encoding)`` sample messages."""
+        result = IngestResult(received=len(messages))
+        by_group: dict[int, tuple[_Group, _Rows]] = {}
+        canonical: dict[SampleLayout, list[tuple[Plant, bytes]]] = {}
+        plants = self.plants
+        for plant_id, payload, encoding in messages:
+            plant = plants.get(plant_id)
+            if plant is None:
+                result.rejected += 1
+                self._reject(None, plant_id, ErrorReport(
+                    code="unknown_plant", plant_id=None, field="plant_id",
+                    expected="a registered plant (register first on …/register)",
+                    received=plant_id[:140], message=f"plant {plant_id!r} is not registered",
+                ), now, result.out)
+                continue
+            if encoding == codec.MSGPACK_ENCODING:
+                canonical.setdefault(plant.layout, []).append((plant, payload))
+                continue
+            self._decode_one(plant, payload, encoding, by_group, result, now)
+        for layout, items in canonical.items():
+            self._decode_canonical(layout, items, by_group, result, now)
+        for group, rows in by_group.values():
+            self._apply(group, rows, result, now)
+        return result
+
+    def _rows_for(self, plant: Plant, by_group: dict[int, tuple[_Group, _Rows]]) -> _Rows:
+        entry = by_group.get(id(plant.group))
+        if entry is None:
+            entry = by_group[id(plant.group)] = (plant.group, _Rows())
+        return entry[1]
+
+    def _decode_one(self, plant: Plant, payload: bytes, encoding: str,
+                    by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
+                    now: float) -> None:
+        try:
+            batch = decode_samples_fast(payload, encoding, plant.layout)
+        except SchemaError as exc:
+            result.rejected += 1
+            self._reject(plant, plant.plant_id, report_for(exc, plant.plant_id), now,
+                         result.out)
+            return
+        rows = self._rows_for(plant, by_group)
+        rows.slots.append(plant.slot)
+        rows.counts.append(batch.K)
+        rows.seq.append(batch.seq)
+        rows.t.append(batch.t)
+        rows.y.append(batch.y)
+        rows.u.append(batch.u)
+        rows.psi.append(batch.psi)
+
+    def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes]],
+                          by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
+                          now: float) -> None:
+        decoder = getattr(codec, "decode_canonical_samples", None)
+        if decoder is None or len(items) < 8:
+            for plant, payload in items:
+                self._decode_one(plant, payload, codec.MSGPACK_ENCODING, by_group, result, now)
+            return
+        decoded = decoder([payload for _, payload in items], layout)
+        ok = decoded.ok
+        rows = self._rows_for(items[0][0], by_group)
+        index = np.flatnonzero(ok)
+        if index.size:
+            rows.slots.extend(items[i][0].slot for i in index.tolist())
+            rows.counts.extend([1] * index.size)
+            rows.seq.append(decoded.seq[index])
+            rows.t.append(decoded.t[index])
+            rows.y.append(decoded.y[index])
+            rows.u.append(None if decoded.u is None else decoded.u[index])
+            rows.psi.append(None if decoded.psi is None else decoded.psi[index])
+        for i in np.flatnonzero(~ok).tolist():
+            plant, payload = items[i]
+            self._decode_one(plant, payload, codec.MSGPACK_ENCODING, by_group, result, now)
+
+    def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float) -> None:
+        """Order, deduplicate, build Ψ, step in rounds and schedule publishing for one group."""
+        if not rows.slots:
+            return
+        n, p = group.n, group.p
+        counts = np.asarray(rows.counts, dtype=np.int64)
+        slots = np.repeat(np.asarray(rows.slots, dtype=np.int64), counts)
+        seq = np.concatenate(rows.seq)
+        t = np.concatenate(rows.t)
+        Y = np.concatenate(rows.y).reshape(-1, n)
+        total = seq.shape[0]
+        # Ψ: the device's where sent; the library's for plants that have one.
+        Psi = np.empty((total, n, p))
+        psi_known = np.zeros(total, dtype=bool)
+        offset = 0
+        for psi_part, k in zip(rows.psi, self._chunk_sizes(rows), strict=True):
+            if psi_part is not None:
+                Psi[offset : offset + k] = psi_part
+                psi_known[offset : offset + k] = True
+            offset += k
+        U = self._inputs(rows)
+
+        # Arrival order within each plant: a stable sort by slot keeps it.
+        order = np.argsort(slots, kind="stable")
+        slots, seq = slots[order], seq[order]
+        starts = np.ones(total, dtype=bool)
+        starts[1:] = slots[1:] != slots[:-1]
+        previous = np.empty(total, dtype=np.int64)
+        previous[starts] = group.last_seq[slots[starts]]
+        previous[~starts] = seq[:-1][~starts[1:]]
+        increasing = bool((seq[~starts] > previous[~starts]).all())
+        if increasing:
+            # Rows at or below the watermark form a prefix of each plant's run.
+            applied = seq > group.last_seq[slots]
+            dup = ~applied
+        else:
+            applied = self._sequential_mask(slots, seq, group.last_seq)
+            dup = ~applied
+        # Gaps, against the previous applied row of the same plant (or the watermark).
+        prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
+        jump = np.where(applied & (prev_applied != _NO_SEQ), seq - prev_applied - 1, 0)
+        n_dup = int(dup.sum())
+        if n_dup:
+            np.add.at(group.duplicates, slots[dup], 1)
+            result.duplicates += n_dup
+        if jump.any():
+            np.add.at(group.gaps, slots, jump)
+            result.gaps += int(jump.sum())
+            for slot in np.unique(slots[jump > 0]).tolist():
+                plant = group.plants[slot]
+                first = int(seq[(slots == slot) & (jump > 0)][0])
+                missing = int(jump[slots == slot].sum())
+                self._reject_gap(plant, first, missing, now, result.out)
+
+        keep = np.flatnonzero(applied)
+        if keep.size == 0:
+            return
+        src = order[keep]  # rows in the concatenated (unsorted) arrays
+        slots, seq = slots[keep], seq[keep]
+        t, Y, U = t[src], Y[src], (None if U is None else U[src])
+        Psi, psi_known = Psi[src], psi_known[src]
+        self._library_psi(group, slots, Y, U, Psi, psi_known)
+        self._first_measurements(group, slots, Y)
+
+        # Rounds: the r-th applied row of each plant is stepped in round r.
+        starts = np.ones(slots.shape[0], dtype=bool)
+        starts[1:] = slots[1:] != slots[:-1]
+        run_start = np.maximum.accumulate(np.where(starts, np.arange(slots.shape[0]), 0))
+        rank = np.arange(slots.shape[0]) - run_start
+        last_ok = np.full(slots.shape[0], False)
+        for r in range(int(rank.max()) + 1):
+            rows_r = np.flatnonzero(rank == r)
+            step = group.bank.step(slots[rows_r], Y[rows_r], Psi[rows_r])
+            ok_rows = rows_r[step.ok]
+            s_ok = slots[ok_rows]
+            group.x_hat[s_ok] = step.x_hat[step.ok]
+            group.theta[s_ok] = step.theta_hat[step.ok]
+            group.theta_std[s_ok] = step.theta_std[step.ok]
+            group.innovation[s_ok] = step.innovation[step.ok]
+            group.nis[s_ok] = step.nis[step.ok]
+            group.t[s_ok] = t[ok_rows]
+            group.last_seq[s_ok] = seq[ok_rows]
+            last_ok[ok_rows] = True
+            for slot, error in step.errors.items():
+                plant = group.plants[slot]
+                bad_seq = int(seq[rows_r][step.slots == slot][0])
+                result.rejected += 1
+                code: ErrorCode = "numerical" if isinstance(error, NumericalError) \
+                    else "not_finite"
+                self._reject(plant, plant.plant_id, ErrorReport(
+                    code=code, plant_id=plant.plant_id, message=str(error)[:4000],
+                    seq=bad_seq, field=getattr(error, "argument", None),
+                    expected=getattr(error, "expected", None),
+                    received=(getattr(error, "received", None) or "")[:4000] or None,
+                ), now, result.out)
+        done = slots[last_ok]
+        n_applied = int(done.shape[0])
+        result.applied += n_applied
+        np.add.at(group.applied, done, 1)
+        np.add.at(group.since_publish, done, 1)
+        self.dirty.update(group.plants[s].plant_id for s in np.unique(done).tolist())
+        self._schedule(group, np.unique(done), now, result.out)
+
+    @staticmethod
+    def _chunk_sizes(rows: _Rows) -> Iterable[int]:
+        """Rows per appended chunk (a canonical chunk holds many single samples)."""
+        return [int(part.shape[0]) for part in rows.seq]
+
+    def _inputs(self, rows: _Rows) -> np.ndarray | None:
+        if all(part is None for part in rows.u):
+            return None
+        width = next(part.shape[1] for part in rows.u if part is not None)
+        parts = [
+            part if part is not None else np.zeros((int(seq.shape[0]), width))
+            for part, seq in zip(rows.u, rows.seq, strict=True)
+        ]
+        return np.concatenate(parts)
+
+    @staticmethod
+    def _sequential_mask(slots: np.ndarray, seq: np.ndarray, watermark: np.ndarray
+                         ) -> np.ndarray:
+        """Rows applied under the sequential rule, for runs that are not increasing."""
+        applied = np.zeros(seq.shape[0], dtype=bool)
+        high: dict[int, int] = {}
+        for i, (slot, s) in enumerate(zip(slots.tolist(), seq.tolist(), strict=True)):
+            top = high.get(slot, int(watermark[slot]))
+            if s > top:
+                applied[i] = True
+                high[slot] = s
+        return applied
+
+    @staticmethod
+    def _previous_applied(slots: np.ndarray, seq: np.ndarray, applied: np.ndarray,
+                          watermark: np.ndarray) -> np.ndarray:
+        """For each row, the seq of the previous applied row of its plant (or the watermark)."""
+        prev = watermark[slots].copy()
+        idx = np.flatnonzero(applied)
+        if idx.size > 1:
+            same = slots[idx[1:]] == slots[idx[:-1]]
+            prev[idx[1:][same]] = seq[idx[:-1][same]]
+        return prev
+
+    def _reject_gap(self, plant: Plant, first: int, missing: int, now: float,
+                    out: Outgoing) -> None:
+        self._reject(plant, plant.plant_id, ErrorReport(
+            code="gap", plant_id=plant.plant_id, seq=first, field="seq",
+            message=f"{missing} sample(s) missing before seq {first}; applied from there",
+            expected="consecutive sequence numbers", received=f"seq {first}",
+        ), now, out)
+        plant.rejected -= 1  # a gap is reported, not a rejected sample
+
+    def _library_psi(self, group: _Group, slots: np.ndarray, Y: np.ndarray,
+                     U: np.ndarray | None, Psi: np.ndarray, psi_known: np.ndarray) -> None:
+        gids = group.psi_group[slots]
+        need = (gids >= 0) & ~psi_known
+        if not need.any():
+            return
+        for gid in np.unique(gids[need]).tolist():
+            rows = np.flatnonzero(need & (gids == gid))
+            library, dt = self._psi_libs[gid]
+            U_rows = None if U is None or library.n_inputs == 0 else U[rows]
+            Psi[rows] = library.psi_batch(Y[rows], U_rows, dt=dt)
+
+    def _first_measurements(self, group: _Group, slots: np.ndarray, Y: np.ndarray) -> None:
+        """x0 = the first measurement for plants whose spec leaves x0 open."""
+        waiting = group.awaiting_x0[slots]
+        if not waiting.any():
+            return
+        seen: set[int] = set()
+        for row in np.flatnonzero(waiting).tolist():
+            slot = int(slots[row])
+            if slot in seen:
+                continue
+            seen.add(slot)
+            plant = group.plants[slot]
+            group.bank.set(slot, observer_from_spec(plant.spec, Y[row]))
+            group.awaiting_x0[slot] = False
+
+    def _schedule(self, group: _Group, slots: np.ndarray, now: float, out: Outgoing) -> None:
+        """ParamUpdates for plants whose publish schedule is due."""
+        due = (group.since_publish[slots] >= group.every[slots]) & (
+            now - group.last_publish[slots] >= group.min_interval[slots]
+        )
+        if not due.any():
+            return
+        slots = slots[due]
+        group.since_publish[slots] = 0
+        group.last_publish[slots] = now
+        for slot in slots.tolist():
+            plant = group.plants[slot]
+            out.params.append((plant.plant_id, encode_param_update(
+                plant.plant_id, plant.epoch, int(group.last_seq[slot]), float(group.t[slot]),
+                group.theta[slot], group.theta_std[slot], group.x_hat[slot],
+                group.innovation[slot], float(group.nis[slot]),
+            )))
+
+
+def encode_param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np.ndarray,
+                        theta_std: np.ndarray, x_hat: np.ndarray, innovation: np.ndarray,
+                        nis: float) -> bytes:
+    """A ParamUpdate's msgpack bytes (the codec's direct encoder when it has one)."""
+    direct = getattr(codec, "encode_param_update", None)
+    if direct is not None:
+        return bytes(direct(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation, nis))
+    return codec.encode(ParamUpdate(
+        plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta.copy(),
+        theta_std=theta_std.copy(), x_hat=x_hat.copy(), innovation=innovation.copy(), nis=nis,
+    ))
