@@ -207,7 +207,7 @@ class WyndaService:
         for entity in self._declared[1:]:
             entity.undeclare()
         self._declared = []
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
         assert self._store is not None
         self._store.close()
         log.info("wynda service %s stopped: %d plants saved, %d samples applied",
@@ -226,7 +226,8 @@ class WyndaService:
             self._wake.set()
 
     def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
-        popleft, messages = self._queue.popleft, []
+        popleft = self._queue.popleft
+        messages: list[tuple[str, bytes, str]] = []
         append = messages.append
         prefix, suffix = len(_PLANT_PREFIX), len(_SAMPLE_SUFFIX)
         for _ in range(min(limit, len(self._queue))):

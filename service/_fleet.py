@@ -34,7 +34,7 @@ import math
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
 
@@ -52,9 +52,16 @@ from schemas.messages import (
     PlantSpec,
 )
 from service._store import PlantRecord
-from service.engine import NumericalError, ObserverBank, SnapshotError, WyNDAObserver
+from service.engine import (
+    BankStepResult,
+    NumericalError,
+    ObserverBank,
+    SnapshotError,
+    WyNDAObserver,
+)
 
-__all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome", "observer_from_spec"]
+__all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome",
+           "observer_from_spec"]
 
 _NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
@@ -133,6 +140,7 @@ class Plant:
     spec: PlantSpec
     spec_key: bytes  # the spec's canonical JSON: "the same spec" means equal bytes
     layout: SampleLayout
+    kind: tuple[int, int, int, bool, bool]  # what the canonical decoder depends on
     group: _Group
     slot: int
     epoch: int = 0
@@ -156,7 +164,6 @@ class _Group:
         self.applied = np.zeros(cap, dtype=np.int64)
         self.duplicates = np.zeros(cap, dtype=np.int64)
         self.gaps = np.zeros(cap, dtype=np.int64)
-        self.since_publish = np.zeros(cap, dtype=np.int64)
         self.last_publish = np.full(cap, -math.inf)
         self.every = np.ones(cap, dtype=np.int64)
         self.min_interval = np.zeros(cap)
@@ -168,10 +175,11 @@ class _Group:
         self.theta_std = np.zeros((cap, p))
         self.innovation = np.zeros((cap, n))
         self.nis = np.zeros(cap)
+        self.dirty = np.zeros(cap, dtype=bool)  # stepped since the last checkpoint
 
-    _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps", "since_publish",
+    _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps",
                       "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
-                      "x_hat", "theta", "theta_std", "innovation", "nis")
+                      "x_hat", "theta", "theta_std", "innovation", "nis", "dirty")
 
     def _fit(self) -> None:
         """Grow the per-slot arrays to the bank's capacity (the bank doubles when full)."""
@@ -191,7 +199,7 @@ class _Group:
 
     def clear_slot(self, slot: int) -> None:
         self.last_seq[slot] = _NO_SEQ
-        for name in ("applied", "duplicates", "gaps", "since_publish", "t", "x_hat",
+        for name in ("applied", "duplicates", "gaps", "t", "x_hat",
                      "theta", "theta_std", "innovation", "nis"):
             getattr(self, name)[slot] = 0
         self.last_publish[slot] = -math.inf
@@ -346,7 +354,9 @@ class Fleet:
         if group is None:
             group = self.groups[(spec.n, spec.p)] = _Group(spec.n, spec.p)
         slot = group.add(observer_from_spec(spec))
-        plant = Plant(plant_id, spec, spec_key, SampleLayout.of(spec), group, slot, epoch)
+        layout = SampleLayout.of(spec)
+        kind = (layout.n, layout.m, layout.p, layout.library, layout.inputs_required)
+        plant = Plant(plant_id, spec, spec_key, layout, kind, group, slot, epoch)
         self._configure_slot(plant)
         group.plants[slot] = plant
         self.plants[plant_id] = plant
@@ -389,7 +399,6 @@ class Fleet:
         group, slot = plant.group, plant.slot
         group.bank.set(slot, observer_from_spec(plant.spec))
         group.awaiting_x0[slot] = plant.spec.x0 is None
-        group.since_publish[slot] = 0
         plant.epoch += 1
         self.dirty.add(plant_id)
         return plant
@@ -431,8 +440,17 @@ class Fleet:
         """A consistent copy of every plant (or of those changed since the last checkpoint),
         cheap enough to take under the service's lock: banks are copied as arrays, and the
         PlantRecords are built later, outside the lock, by `Checkpoint.records`."""
-        ids = sorted(self.dirty) if dirty_only else sorted(self.plants)
+        if dirty_only:
+            changed = set(self.dirty)
+            for group in self.groups.values():
+                changed.update(group.plants[s].plant_id for s in np.flatnonzero(group.dirty)
+                               .tolist() if s in group.plants)
+            ids = sorted(changed)
+        else:
+            ids = sorted(self.plants)
         self.dirty.clear()
+        for group in self.groups.values():
+            group.dirty[:] = False
         banks: dict[int, ObserverBank] = {}
         entries: list[_Entry] = []
         for plant_id in ids:
@@ -511,7 +529,7 @@ class Fleet:
         """Apply a micro-batch of ``(plant_id, payload, encoding)`` sample messages."""
         result = IngestResult(received=len(messages))
         by_group: dict[int, tuple[_Group, _Rows]] = {}
-        canonical: dict[SampleLayout, list[tuple[Plant, bytes]]] = {}
+        canonical: dict[tuple[int, int, int, bool, bool], list[tuple[Plant, bytes]]] = {}
         plants = self.plants
         for plant_id, payload, encoding in messages:
             plant = plants.get(plant_id)
@@ -524,11 +542,14 @@ class Fleet:
                 ), now, result.out)
                 continue
             if encoding == codec.MSGPACK_ENCODING:
-                canonical.setdefault(plant.layout, []).append((plant, payload))
+                found = canonical.get(plant.kind)
+                if found is None:
+                    found = canonical[plant.kind] = []
+                found.append((plant, payload))
                 continue
             self._decode_one(plant, payload, encoding, by_group, result, now)
-        for layout, items in canonical.items():
-            self._decode_canonical(layout, items, by_group, result, now)
+        for items in canonical.values():
+            self._decode_canonical(items[0][0].layout, items, by_group, result, now)
         for group, rows in by_group.values():
             self._apply(group, rows, result, now)
         return result
@@ -646,44 +667,43 @@ class Fleet:
         self._library_psi(group, slots, Y, U, Psi, psi_known)
         self._first_measurements(group, slots, Y)
 
-        # Rounds: the r-th applied row of each plant is stepped in round r.
+        # Rounds: the r-th applied row of each plant is stepped in round r, all rounds in
+        # one bank call.
         starts = np.ones(slots.shape[0], dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
         run_start = np.maximum.accumulate(np.where(starts, np.arange(slots.shape[0]), 0))
         rank = np.arange(slots.shape[0]) - run_start
-        last_ok = np.full(slots.shape[0], False)
-        for r in range(int(rank.max()) + 1):
-            rows_r = np.flatnonzero(rank == r)
-            step = group.bank.step(slots[rows_r], Y[rows_r], Psi[rows_r])
-            ok_rows = rows_r[step.ok]
-            s_ok = slots[ok_rows]
-            group.x_hat[s_ok] = step.x_hat[step.ok]
-            group.theta[s_ok] = step.theta_hat[step.ok]
-            group.theta_std[s_ok] = step.theta_std[step.ok]
-            group.innovation[s_ok] = step.innovation[step.ok]
-            group.nis[s_ok] = step.nis[step.ok]
-            group.t[s_ok] = t[ok_rows]
-            group.last_seq[s_ok] = seq[ok_rows]
-            last_ok[ok_rows] = True
-            for slot, error in step.errors.items():
-                plant = group.plants[slot]
-                bad_seq = int(seq[rows_r][step.slots == slot][0])
-                result.rejected += 1
-                code: ErrorCode = "numerical" if isinstance(error, NumericalError) \
-                    else "not_finite"
-                self._reject(plant, plant.plant_id, ErrorReport(
-                    code=code, plant_id=plant.plant_id, message=str(error)[:4000],
-                    seq=bad_seq, field=getattr(error, "argument", None),
-                    expected=getattr(error, "expected", None),
-                    received=(getattr(error, "received", None) or "")[:4000] or None,
-                ), now, result.out)
-        done = slots[last_ok]
-        n_applied = int(done.shape[0])
-        result.applied += n_applied
+        by_round = np.argsort(rank, kind="stable")
+        slots, seq, t = slots[by_round], seq[by_round], t[by_round]
+        Y, Psi = Y[by_round], Psi[by_round]
+        bounds = np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2))
+        step = group.bank.step_rounds(slots, Y, Psi, bounds)
+        for row, error in step.row_errors.items():
+            plant = group.plants[int(slots[row])]
+            result.rejected += 1
+            code: ErrorCode = "numerical" if isinstance(error, NumericalError) else "not_finite"
+            self._reject(plant, plant.plant_id, ErrorReport(
+                code=code, plant_id=plant.plant_id, message=str(error)[:4000],
+                seq=int(seq[row]), field=getattr(error, "argument", None),
+                expected=getattr(error, "expected", None),
+                received=(getattr(error, "received", None) or "")[:4000] or None,
+            ), now, result.out)
+        ok_rows = np.flatnonzero(step.ok)
+        done = slots[ok_rows]
+        # The last applied row of each plant carries what to publish and remember.
+        last = ok_rows[::-1][np.unique(done[::-1], return_index=True)[1]]
+        s_last = slots[last]
+        group.x_hat[s_last] = step.x_hat[last]
+        group.theta[s_last] = step.theta_hat[last]
+        group.theta_std[s_last] = step.theta_std[last]
+        group.innovation[s_last] = step.innovation[last]
+        group.nis[s_last] = step.nis[last]
+        group.t[s_last] = t[last]
+        group.last_seq[s_last] = seq[last]
+        self._schedule(group, slots, seq, t, ok_rows, step, now, result.out)
         np.add.at(group.applied, done, 1)
-        np.add.at(group.since_publish, done, 1)
-        self.dirty.update(group.plants[s].plant_id for s in np.unique(done).tolist())
-        self._schedule(group, np.unique(done), now, result.out)
+        group.dirty[done] = True
+        result.applied += int(done.shape[0])
 
     @staticmethod
     def _chunk_sizes(rows: _Rows) -> Iterable[int]:
@@ -717,7 +737,7 @@ class Fleet:
     def _previous_applied(slots: np.ndarray, seq: np.ndarray, applied: np.ndarray,
                           watermark: np.ndarray) -> np.ndarray:
         """For each row, the seq of the previous applied row of its plant (or the watermark)."""
-        prev = watermark[slots].copy()
+        prev: np.ndarray = watermark[slots].copy()
         idx = np.flatnonzero(applied)
         if idx.size > 1:
             same = slots[idx[1:]] == slots[idx[:-1]]
@@ -760,22 +780,48 @@ class Fleet:
             group.bank.set(slot, observer_from_spec(plant.spec, Y[row]))
             group.awaiting_x0[slot] = False
 
-    def _schedule(self, group: _Group, slots: np.ndarray, now: float, out: Outgoing) -> None:
-        """ParamUpdates for plants whose publish schedule is due."""
-        due = (group.since_publish[slots] >= group.every[slots]) & (
-            now - group.last_publish[slots] >= group.min_interval[slots]
-        )
+    def _schedule(self, group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
+                  ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing) -> None:
+        """ParamUpdates for this micro-batch's applied rows (`ok_rows`, in round order).
+
+        A row is due when it is its plant's k-th, 2k-th, … applied sample (k =
+        ``publish.every``); the update describes exactly that sample. With a rate limit
+        (``max_rate_hz``) a plant publishes at most one update per micro-batch — its last due
+        row — and only if 1/max_rate_hz has passed since its previous one; a held-back update
+        is not sent later (the next due one supersedes it).
+        """
+        if ok_rows.size == 0:
+            return
+        row_slots = slots[ok_rows]
+        by_plant = np.argsort(row_slots, kind="stable")  # each plant's rows stay in seq order
+        sorted_slots = row_slots[by_plant]
+        first = np.ones(sorted_slots.shape[0], dtype=bool)
+        first[1:] = sorted_slots[1:] != sorted_slots[:-1]
+        position = np.arange(sorted_slots.shape[0])
+        rank = position - np.maximum.accumulate(np.where(first, position, 0))
+        count = group.applied[sorted_slots] + rank + 1
+        due = count % group.every[sorted_slots] == 0
         if not due.any():
             return
-        slots = slots[due]
-        group.since_publish[slots] = 0
-        group.last_publish[slots] = now
-        for slot in slots.tolist():
-            plant = group.plants[slot]
+        rows = ok_rows[by_plant[due]]
+        limited = group.min_interval[slots[rows]] > 0.0
+        if limited.any():
+            keep = ~limited
+            lim_rows = rows[limited]
+            lim_slots = slots[lim_rows]
+            # The last due row of each rate-limited plant, if its interval has passed.
+            last = lim_rows[::-1][np.unique(lim_slots[::-1], return_index=True)[1]]
+            last = last[now - group.last_publish[slots[last]] >= group.min_interval[slots[last]]]
+            rows = np.concatenate([rows[keep], last])
+        if rows.size == 0:
+            return
+        group.last_publish[slots[rows]] = now
+        for row in rows.tolist():
+            plant = group.plants[int(slots[row])]
             out.params.append((plant.plant_id, encode_param_update(
-                plant.plant_id, plant.epoch, int(group.last_seq[slot]), float(group.t[slot]),
-                group.theta[slot], group.theta_std[slot], group.x_hat[slot],
-                group.innovation[slot], float(group.nis[slot]),
+                plant.plant_id, plant.epoch, int(seq[row]), float(t[row]),
+                step.theta_hat[row], step.theta_std[row], step.x_hat[row],
+                step.innovation[row], float(step.nis[row]),
             )))
 
 

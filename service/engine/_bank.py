@@ -56,6 +56,7 @@ class BankStepResult:
     nis: np.ndarray
     forgetting: np.ndarray
     errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
+    row_errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
 
     def raise_for_errors(self) -> None:
         """Raise the first row's error, if any row was rejected."""
@@ -179,59 +180,124 @@ class ObserverBank:
         twin._occupied, twin._free = self._occupied.copy(), list(self._free)
         return twin
 
-    def step(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray
-             ) -> BankStepResult:
-        """Step m distinct plants: row r of Y (m, n) and Psi (m, n, p) goes to ``slots[r]``."""
-        n, p, lay = self.n_states, self.n_params, self._layout
+    def step_rounds(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray,
+                    bounds: Sequence[int] | np.ndarray) -> BankStepResult:
+        """Several successive steps in one call: rows ``bounds[r]:bounds[r+1]`` are round r.
+
+        Equal to ``step`` called once per round, in order (so a plant may appear once in
+        every round: its samples are applied in round order), bit for bit. Slots must be
+        distinct within a round. A rejected row leaves its plant as it was before that row;
+        the plant's rows in later rounds still step. Plain-mode (``safeguards=False``) plants
+        are stepped round by round through the reference path.
+        """
         slot_array = np.asarray(slots)
-        if slot_array.ndim != 1 or (slot_array.size and slot_array.dtype.kind not in "iu"):
+        bound_array = np.asarray(bounds)
+        if slot_array.ndim != 1:
+            raise InvalidArgumentError("slots", "a 1-D sequence of integer slots",
+                                       f"{slot_array!r}"[:120])
+        m = int(slot_array.shape[0])
+        if bound_array.ndim != 1 or bound_array.size < 1 or (
+            bound_array.dtype.kind not in "iu") or int(bound_array[0]) != 0 or int(
+                bound_array[-1]) != m or (np.diff(bound_array) < 0).any():
             raise InvalidArgumentError(
-                "slots", "a 1-D sequence of integer slots", f"{slot_array!r}"[:120]
+                "bounds", f"non-decreasing round starts from 0 to len(slots) = {m}",
+                f"{bound_array!r}"[:120],
             )
-        slot_array = slot_array.astype(np.int64, copy=True)
-        m = slot_array.shape[0]
+        bound_array = bound_array.astype(np.int64)
+        slot_array = self._checked_slots(slot_array, bound_array)
+        n, p, lay = self.n_states, self.n_params, self._layout
+        Y_arr = as_array(Y, "Y", (m, n))
+        Psi_arr = as_array(Psi, "Psi", (m, n, p))
+        outs = np.empty((m, lay.output_size))
+        status = np.empty(m, dtype=np.int64)
+        if (self._configs[slot_array, CFG_SAFEGUARDS] == 0.0).any():
+            for a, b in zip(bound_array[:-1].tolist(), bound_array[1:].tolist(), strict=True):
+                self._step_into(slot_array[a:b], Y_arr[a:b], Psi_arr[a:b], outs[a:b],
+                                status[a:b])
+        else:
+            _kernel.step_bank_rounds(n, p, self._offsets, self._states, self._configs,
+                                     slot_array, Y_arr, Psi_arr, outs, status, self._scratch,
+                                     bound_array)
+        return self._result(slot_array, Y_arr, Psi_arr, outs, status)
+
+    def _checked_slots(self, slots: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+        """Integer, occupied slots, distinct within each round ``bounds[r]:bounds[r+1]``."""
+        if slots.ndim != 1 or (slots.size and slots.dtype.kind not in "iu"):
+            raise InvalidArgumentError(
+                "slots", "a 1-D sequence of integer slots", f"{slots!r}"[:120]
+            )
+        slot_array = slots.astype(np.int64, copy=True)
         valid = (slot_array >= 0) & (slot_array < self.capacity)
         valid[valid] = self._occupied[slot_array[valid]]
         if not valid.all():
             r = int(np.flatnonzero(~valid)[0])
             self._check_slot(int(slot_array[r]), f"slots[{r}]")
-        counts = np.bincount(slot_array, minlength=0) if m else slot_array
-        if m and counts.max() > 1:
-            raise InvalidArgumentError(
-                "slots", "distinct slots (step a plant's samples in successive calls)",
-                f"slot {int(np.argmax(counts))} repeated",
+        if slot_array.size:
+            # A repeat within a round shows as equal neighbours once rows are sorted by
+            # (round, slot).
+            rounds = np.repeat(np.arange(bounds.shape[0] - 1), np.diff(bounds))
+            order = np.lexsort((slot_array, rounds))
+            same = (slot_array[order][1:] == slot_array[order][:-1]) & (
+                rounds[order][1:] == rounds[order][:-1])
+            if same.any():
+                slot = int(slot_array[order][1:][same][0])
+                raise InvalidArgumentError(
+                    "slots", "distinct slots (step a plant's samples in successive calls)",
+                    f"slot {slot} repeated",
+                )
+        return slot_array
+
+    def _result(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray,
+                status: np.ndarray) -> BankStepResult:
+        ok = status == _kernel.STATUS_OK
+        errors: dict[int, InvalidArgumentError | NumericalError] = {}
+        row_errors: dict[int, InvalidArgumentError | NumericalError] = {}
+        for row in np.flatnonzero(~ok).tolist():
+            outs[row] = np.nan
+            row_errors[row] = status_error(
+                int(status[row]), Y[row], Psi[row], f"Y[{row}]", f"Psi[{row}]"
             )
-        Y_arr = as_array(Y, "Y", (m, n))
-        Psi_arr = as_array(Psi, "Psi", (m, n, p))
-        outs = np.empty((m, lay.output_size))
-        status = np.empty(m, dtype=np.int64)
+            errors.setdefault(int(slots[row]), row_errors[row])
+        m = slots.shape[0]
+        views = {
+            name: outs[:, start : start + int(np.prod(shape))].reshape((m, *shape))
+            for name, start, shape in self._layout.output_fields()
+        }
+        return BankStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
+                              **views)
+
+    def _step_into(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray,
+                   status: np.ndarray) -> None:
+        """Step distinct, checked `slots`, writing `outs` and `status` in place."""
+        n, p, lay = self.n_states, self.n_params, self._layout
         # The plain recursion (safeguards off) goes through the numpy reference, row by row,
         # exactly as WyNDAObserver.step does; the safeguarded rows go through the kernel.
-        plain = self._configs[slot_array, CFG_SAFEGUARDS] == 0.0
+        plain = self._configs[slots, CFG_SAFEGUARDS] == 0.0
         if plain.any():
             guarded = np.flatnonzero(~plain)
             sub_status = np.empty(guarded.shape[0], dtype=np.int64)
             sub_outs = np.empty((guarded.shape[0], lay.output_size))
-            _kernel.step_bank(n, p, self._offsets, self._states, self._configs,
-                              slot_array[guarded], Y_arr[guarded], Psi_arr[guarded], sub_outs,
-                              sub_status, self._scratch)
+            _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slots[guarded],
+                              Y[guarded], Psi[guarded], sub_outs, sub_status, self._scratch)
             outs[guarded], status[guarded] = sub_outs, sub_status
             for row in np.flatnonzero(plain).tolist():
-                slot = int(slot_array[row])
-                status[row] = step_plain(lay, self._states[slot], self._configs[slot],
-                                         Y_arr[row], Psi_arr[row], outs[row])
+                slot = int(slots[row])
+                status[row] = step_plain(lay, self._states[slot], self._configs[slot], Y[row],
+                                         Psi[row], outs[row])
         else:
-            _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slot_array,
-                              Y_arr, Psi_arr, outs, status, self._scratch)
-        ok = status == _kernel.STATUS_OK
-        errors: dict[int, InvalidArgumentError | NumericalError] = {}
-        for row in np.flatnonzero(~ok).tolist():
-            outs[row] = np.nan
-            errors[int(slot_array[row])] = status_error(
-                int(status[row]), Y_arr[row], Psi_arr[row], f"Y[{row}]", f"Psi[{row}]"
-            )
-        views = {
-            name: outs[:, start : start + int(np.prod(shape))].reshape((m, *shape))
-            for name, start, shape in lay.output_fields()
-        }
-        return BankStepResult(slots=slot_array, ok=ok, errors=errors, **views)
+            _kernel.step_bank(n, p, self._offsets, self._states, self._configs, slots, Y, Psi,
+                              outs, status, self._scratch)
+
+    def step(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray
+             ) -> BankStepResult:
+        """Step m distinct plants: row r of Y (m, n) and Psi (m, n, p) goes to ``slots[r]``."""
+        n, p, lay = self.n_states, self.n_params, self._layout
+        raw = np.asarray(slots)
+        slot_array = self._checked_slots(raw, np.array([0, raw.shape[0] if raw.ndim else 0]))
+        m = slot_array.shape[0]
+        Y_arr = as_array(Y, "Y", (m, n))
+        Psi_arr = as_array(Psi, "Psi", (m, n, p))
+        outs = np.empty((m, lay.output_size))
+        status = np.empty(m, dtype=np.int64)
+        self._step_into(slot_array, Y_arr, Psi_arr, outs, status)
+        return self._result(slot_array, Y_arr, Psi_arr, outs, status)

@@ -1026,6 +1026,25 @@ def step_bank(  # pragma: no cover - compiled
 
 
 @_jit
+def step_bank_rounds(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+    bounds: np.ndarray,
+) -> None:
+    """`step_bank` over consecutive rounds: rows bounds[r]:bounds[r+1] form round r, whose
+    slots are distinct; round r+1 sees the states round r committed. One call instead of one
+    per round (a plant with K samples in a micro-batch needs K rounds)."""
+    width = min(BLOCK, max(slots.shape[0], 1))
+    X, C, O, Yb, Pb, T, st = _workspace(
+        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+    )
+    for r in range(bounds.shape[0] - 1):
+        a, b = bounds[r], bounds[r + 1]
+        _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
+                   status[a:b], X, C, O, Yb, Pb, T, st)
+
+
+@_jit
 def step_one(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
     y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int,

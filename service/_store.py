@@ -1,0 +1,489 @@
+"""The service's SQLite store: every plant's spec, epoch, counters and observer snapshot.
+
+The service writes the fleet here from a background thread so that a restart restores every
+plant and carries on from its last applied ``seq``. The store is one SQLite file of one table::
+
+    plants(plant_id TEXT PRIMARY KEY, spec TEXT, epoch INTEGER, last_seq INTEGER NULL,
+           counters TEXT, observer BLOB, saved_at REAL)
+
+* ``spec`` is the PlantSpec as JSON (``schemas.codec``), readable with the ``sqlite3`` shell;
+* ``counters`` is a JSON object of non-negative ints;
+* ``observer`` is ``WyNDAObserver.snapshot()`` as msgpack, every numpy array as one ext of
+  type 1 laid out as on the wire (``schemas.codec``): ``ndim`` (uint8), the dimensions (uint32
+  each), then the values as float64, all little-endian. Raw bytes, so a restore is
+  bit-identical; never pickle, so opening a store cannot run code.
+
+The file is marked as ours with ``PRAGMA application_id`` and versioned with ``PRAGMA
+user_version``. A file that is not SQLite, belongs to another application or has a newer schema
+is refused with StoreError *before anything is written to it* (it is inspected through a
+read-only connection), because the store is pointed at by a config setting and a wrong setting
+must not destroy someone else's data. WAL with ``synchronous=NORMAL`` keeps the writer from
+blocking readers and costs no fsync per commit; a crash loses at most the last saves, never
+consistency.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import struct
+import threading
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType, TracebackType
+from typing import Any, Final, Self
+
+import msgpack
+import numpy as np
+
+from schemas import codec
+from schemas.errors import InvalidArgumentError, SchemaError
+from schemas.keys import validate_plant_id
+from schemas.messages import PlantSpec
+from service._errors import StoreError
+from service.engine import SnapshotError, WyNDAObserver
+
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "PlantRecord", "Store"]
+
+APPLICATION_ID: Final = 0x57594E44  # "WYND"
+SCHEMA_VERSION: Final = 1
+
+_MAX_INT: Final = 2**63 - 1  # SQLite's INTEGER, and the protocol's Seq
+_SQLITE_MAGIC: Final = b"SQLite format 3\x00"
+_ARRAY_EXT: Final = 1
+_MAX_NDIM: Final = 8
+
+_CREATE_PLANTS: Final = """
+CREATE TABLE plants (
+    plant_id TEXT PRIMARY KEY NOT NULL,
+    spec     TEXT NOT NULL,
+    epoch    INTEGER NOT NULL,
+    last_seq INTEGER,
+    counters TEXT NOT NULL,
+    observer BLOB NOT NULL,
+    saved_at REAL NOT NULL
+)"""
+_COLUMNS: Final = ("plant_id", "spec", "epoch", "last_seq", "counters", "observer", "saved_at")
+_UPSERT: Final = (
+    "INSERT INTO plants (plant_id, spec, epoch, last_seq, counters, observer, saved_at) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plant_id) DO UPDATE SET "
+    "spec = excluded.spec, epoch = excluded.epoch, last_seq = excluded.last_seq, "
+    "counters = excluded.counters, observer = excluded.observer, saved_at = excluded.saved_at"
+)
+_SELECT: Final = (
+    "SELECT plant_id, spec, epoch, last_seq, counters, observer FROM plants ORDER BY plant_id"
+)
+
+_Row = tuple[str, str, int, int | None, str, bytes, float]
+
+
+# --- records ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PlantRecord:
+    """One plant as stored: what the service needs to re-create it exactly.
+
+    Validated on construction, so a bad record is refused where it is made rather than when the
+    writer thread saves it (InvalidArgumentError naming the field). `counters` is copied into a
+    read-only mapping, since the record is a snapshot handed to another thread. `observer`
+    should be a fresh ``WyNDAObserver.snapshot()`` (whose arrays are already copies); it is
+    checked when saved. Equality is identity: field-wise ``==`` would compare numpy arrays.
+    """
+
+    plant_id: str
+    spec: PlantSpec
+    epoch: int
+    last_seq: int | None
+    counters: Mapping[str, int]
+    observer: Mapping[str, Any]
+
+    def __post_init__(self) -> None:
+        validate_plant_id(self.plant_id)
+        if not isinstance(self.spec, PlantSpec):
+            raise InvalidArgumentError("spec", "a PlantSpec", type(self.spec).__name__)
+        _check_int(self.epoch, "epoch")
+        if self.last_seq is not None:
+            _check_int(self.last_seq, "last_seq")
+        object.__setattr__(self, "counters", MappingProxyType(_checked_counters(self.counters)))
+        if not isinstance(self.observer, Mapping):
+            raise InvalidArgumentError("observer", "a mapping (WyNDAObserver.snapshot())",
+                                       type(self.observer).__name__)
+
+
+def _check_int(value: object, name: str) -> int:
+    if type(value) is not int or not 0 <= value <= _MAX_INT:
+        raise InvalidArgumentError(name, f"an int in [0, {_MAX_INT}]", _short(value))
+    return value
+
+
+def _checked_counters(counters: object) -> dict[str, int]:
+    if not isinstance(counters, Mapping):
+        raise InvalidArgumentError("counters", "a mapping of str to int",
+                                   type(counters).__name__)
+    out: dict[str, int] = {}
+    for key, value in counters.items():
+        if not isinstance(key, str) or not key.isidentifier():
+            raise InvalidArgumentError("counters", "identifiers as keys", _short(key))
+        out[key] = _check_int(value, f"counters.{key}")
+    return out
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+# --- the observer blob -----------------------------------------------------------------------
+
+
+def _pack_default(obj: object) -> object:
+    """msgpack's hook for what it cannot pack itself: numpy arrays and numpy scalars."""
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "fiu" or obj.ndim > _MAX_NDIM:
+            raise TypeError(f"an array of {obj.dtype} with {obj.ndim} dimensions")
+        header = struct.pack(f"<B{obj.ndim}I", obj.ndim, *obj.shape)
+        # tobytes() is row-major whatever the array's layout; astype only if not float64 LE.
+        return msgpack.ExtType(_ARRAY_EXT, header + obj.astype("<f8", copy=False).tobytes())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    raise TypeError(f"a {type(obj).__name__}")
+
+
+def _unpack_ext(code: int, data: bytes) -> np.ndarray:
+    """The inverse of `_pack_default` for arrays; the declared shape must match the length."""
+    if code != _ARRAY_EXT:
+        raise ValueError(f"unknown msgpack ext type {code}")
+    if not data or data[0] > _MAX_NDIM:
+        raise ValueError("array ext: bad ndim")
+    ndim = data[0]
+    offset = 1 + 4 * ndim
+    if len(data) < offset:
+        raise ValueError("array ext: truncated shape")
+    shape = struct.unpack_from(f"<{ndim}I", data, 1)
+    if len(data) != offset + 8 * math.prod(shape):
+        raise ValueError(f"array ext: {len(data)} bytes do not hold shape {shape}")
+    return np.frombuffer(data, dtype="<f8", offset=offset).reshape(shape).astype(np.float64)
+
+
+def _encode_observer(packer: msgpack.Packer, snapshot: Mapping[str, Any]) -> bytes:
+    for key in snapshot:
+        if not isinstance(key, str):
+            raise InvalidArgumentError("observer", "str keys", _short(key))
+    try:
+        blob: bytes = packer.pack(snapshot if type(snapshot) is dict else dict(snapshot))
+    except (TypeError, ValueError, OverflowError) as exc:
+        packer.reset()
+        raise InvalidArgumentError(
+            "observer", "plain data and float arrays (WyNDAObserver.snapshot())", str(exc)
+        ) from None
+    return blob
+
+
+def _decode_observer(blob: bytes) -> dict[str, Any]:
+    try:
+        data = msgpack.unpackb(blob, raw=False, ext_hook=_unpack_ext, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise ValueError(f"undecodable msgpack: {exc}") from None
+    if not isinstance(data, dict) or not all(isinstance(key, str) for key in data):
+        raise ValueError(f"expected a map with str keys, got {type(data).__name__}")
+    return data
+
+
+def _plausible_header(header: bytes) -> bool:
+    """The fixed fields of a SQLite header (page size, format versions, payload fractions):
+    unless they hold, the application_id and user_version next to them are noise."""
+    (page_size,) = struct.unpack_from(">H", header, 16)
+    return (
+        (page_size == 1 or (512 <= page_size <= 32768 and page_size & (page_size - 1) == 0))
+        and header[18] in (1, 2)
+        and header[19] in (1, 2)
+        and header[21:24] == b"\x40\x20\x20"
+    )
+
+
+# --- the store -------------------------------------------------------------------------------
+
+
+class Store:
+    """The plants of one service in one SQLite file; safe to share between threads.
+
+    One connection, serialised by a lock: the service saves from its writer thread and loads
+    from the main thread at startup, and SQLite itself needs no more concurrency than that.
+    Every method raises StoreError for what SQLite refuses (and for use after `close`).
+    """
+
+    FILENAME: Final = "wynda.sqlite3"
+
+    @classmethod
+    def open(cls, data_dir: Path) -> Store:
+        """The store in `data_dir` (created, with its parents, if missing)."""
+        path = Path(data_dir) / cls.FILENAME
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(path, f"cannot create its directory: {exc}") from exc
+        return cls(path)
+
+    def __init__(self, path: Path) -> None:
+        """Open the store at `path`, creating it if it is missing or an empty file.
+
+        Raises:
+            StoreError: the file is not SQLite, is corrupt, belongs to another application or
+                has a newer schema; the file is then left exactly as it was.
+        """
+        self._path = Path(path)
+        self._lock = threading.Lock()
+        fresh = self._inspect()
+        try:
+            conn = sqlite3.connect(self._path, isolation_level=None, check_same_thread=False)
+        except sqlite3.Error as exc:
+            raise StoreError(self._path, f"cannot open: {exc}") from exc
+        try:
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise StoreError(self._path, f"cannot use WAL journal mode (got {mode!r})")
+            conn.execute("PRAGMA synchronous = NORMAL")
+            conn.execute("PRAGMA busy_timeout = 5000")
+            if fresh:
+                self._initialise(conn)
+        except BaseException as exc:
+            conn.close()
+            if isinstance(exc, sqlite3.Error):
+                raise StoreError(self._path, f"cannot initialise: {exc}") from exc
+            raise
+        self._conn: sqlite3.Connection | None = conn
+
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    # --- opening ---------------------------------------------------------------------------
+
+    def _inspect(self) -> bool:
+        """Check the file before anything writes to it; True if it is new (to initialise).
+
+        The header is read directly first (cheap, and refuses most foreign files before SQLite
+        opens them), then through a read-only connection, which cannot checkpoint or roll back
+        anything into the file.
+        """
+        path = self._path
+        try:
+            with path.open("rb") as file:
+                header = file.read(100)
+        except FileNotFoundError:
+            return True
+        except OSError as exc:
+            raise StoreError(path, f"cannot read: {exc}") from exc
+        has_wal = path.with_name(path.name + "-wal").exists()
+        if header:
+            if len(header) < 100 or not header.startswith(_SQLITE_MAGIC):
+                raise StoreError(path, "not a SQLite database (no SQLite header)")
+            if not _plausible_header(header):
+                raise StoreError(path, "not a SQLite database (invalid header)")
+            (user_version,) = struct.unpack_from(">i", header, 60)  # signed, as SQLite reads it
+            (application_id,) = struct.unpack_from(">I", header, 68)
+            self._check_marks(application_id, user_version, has_tables=False)
+        elif not has_wal:
+            return True  # an empty file: SQLite's empty database
+        # Without a WAL file the main file is the whole database: read it as immutable, so
+        # that not even a -shm or -wal file appears next to a file we may refuse.
+        mode = "ro" if has_wal else "ro&immutable=1"
+        try:
+            conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode={mode}", uri=True,
+                                   isolation_level=None)
+        except sqlite3.Error as exc:
+            raise StoreError(path, f"cannot open: {exc}") from exc
+        try:
+            application_id = conn.execute("PRAGMA application_id").fetchone()[0] & 0xFFFFFFFF
+            user_version = conn.execute("PRAGMA user_version").fetchone()[0]
+            tables = {row[0] for row in conn.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'"
+            )}
+            self._check_marks(application_id, user_version, has_tables=bool(tables))
+            if application_id == 0:
+                return True  # an empty, unmarked SQLite file: ours to initialise
+            problems = [row[0] for row in conn.execute("PRAGMA quick_check(5)")]
+            if problems != ["ok"]:
+                raise StoreError(path, f"corrupt database: {'; '.join(map(str, problems))}")
+            columns = tuple(row[1] for row in conn.execute("PRAGMA table_info(plants)"))
+            if columns != _COLUMNS:
+                raise StoreError(path, f"table 'plants' has columns {columns}, expected "
+                                       f"{_COLUMNS}")
+        except sqlite3.Error as exc:
+            raise StoreError(path, f"not a SQLite database or corrupt: {exc}") from exc
+        finally:
+            conn.close()
+        return False
+
+    def _check_marks(self, application_id: int, user_version: int, *, has_tables: bool) -> None:
+        """Refuse a file whose application_id / user_version / tables are not a wynda store."""
+        if application_id != APPLICATION_ID and (application_id != 0 or has_tables
+                                                  or user_version != 0):
+            raise StoreError(
+                self._path,
+                f"belongs to another application (application_id 0x{application_id:08X}, "
+                f"user_version {user_version}; wynda's is 0x{APPLICATION_ID:08X})",
+            )
+        if application_id == APPLICATION_ID and user_version > SCHEMA_VERSION:
+            raise StoreError(self._path, f"schema version {user_version} is newer than "
+                                         f"{SCHEMA_VERSION}, the newest this wynda reads")
+        if application_id == APPLICATION_ID and user_version < SCHEMA_VERSION:
+            raise StoreError(self._path, f"unknown schema version {user_version}")
+
+    @staticmethod
+    def _initialise(conn: sqlite3.Connection) -> None:
+        """Create the table and mark the file, in one transaction: a file is either unmarked
+        and empty or a complete store."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute(_CREATE_PLANTS)
+            conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    # --- reading and writing ---------------------------------------------------------------
+
+    def _connection(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise StoreError(self._path, "the store is closed")
+        return self._conn
+
+    def load(self) -> list[PlantRecord]:
+        """Every stored plant, sorted by plant_id, each checked as thoroughly as a restore.
+
+        Raises:
+            StoreError: naming the plant and the field, for the first row that cannot be
+                restored (a row is never skipped: dropping a plant silently would lose it at
+                the next save).
+        """
+        with self._lock:
+            try:
+                rows = self._connection().execute(_SELECT).fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(self._path, f"cannot read: {exc}") from exc
+        specs: dict[object, PlantSpec] = {}  # fleets share specs: decode each text once
+        return [self._record(row, specs) for row in rows]
+
+    def _record(self, row: tuple[Any, ...], specs: dict[object, PlantSpec]) -> PlantRecord:
+        plant_id, spec_text, epoch, last_seq, counters_text, blob = row
+
+        def fail(field: str, reason: object) -> StoreError:
+            return StoreError(self._path, f"plant {plant_id!r}: field {field!r}: {reason}")
+
+        try:
+            validate_plant_id(plant_id)
+        except InvalidArgumentError as exc:
+            raise fail("plant_id", exc) from None
+        spec = specs.get(spec_text)
+        if spec is None:
+            if not isinstance(spec_text, str):
+                raise fail("spec", f"expected JSON text, got {type(spec_text).__name__}")
+            try:
+                spec = codec.decode(spec_text.encode(), "application/json", PlantSpec)
+            except (SchemaError, UnicodeError) as exc:
+                raise fail("spec", exc) from None
+            specs[spec_text] = spec
+        for name, value in (("epoch", epoch), ("last_seq", last_seq)):
+            if value is not None or name == "epoch":
+                try:
+                    _check_int(value, name)
+                except InvalidArgumentError as exc:
+                    raise fail(name, exc) from None
+        try:
+            if not isinstance(counters_text, str):
+                raise ValueError(f"expected JSON text, got {type(counters_text).__name__}")
+            counters = _checked_counters(json.loads(counters_text))
+        except (ValueError, InvalidArgumentError) as exc:
+            raise fail("counters", exc) from None
+        if not isinstance(blob, bytes):
+            raise fail("observer", f"expected a blob, got {type(blob).__name__}")
+        try:
+            observer = _decode_observer(blob)
+            restored = WyNDAObserver.from_snapshot(observer)
+        except SnapshotError as exc:
+            raise fail(f"observer.{exc.field}", exc) from None
+        except (ValueError, InvalidArgumentError) as exc:
+            raise fail("observer", exc) from None
+        if (restored.n_states, restored.n_params) != (spec.n, spec.p):
+            raise fail("observer", f"shape (n, p) = {(restored.n_states, restored.n_params)} "
+                                   f"does not match the spec's {(spec.n, spec.p)}")
+        return PlantRecord(plant_id, spec, epoch, last_seq, counters, observer)
+
+    def save(self, records: Iterable[PlantRecord]) -> int:
+        """Insert or replace every record, all in one transaction; the number saved.
+
+        All or nothing: the records are encoded before the transaction starts, so a bad record
+        or an iterable that raises leaves the store as it was, and a failing write is rolled
+        back. A plant_id given twice keeps its last record.
+
+        Raises:
+            InvalidArgumentError: an item is not a PlantRecord or its observer cannot be
+                encoded (nothing written).
+            StoreError: SQLite refused the write (nothing written).
+        """
+        packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
+        saved_at = time.time()
+        rows: list[_Row] = []
+        for index, record in enumerate(records):
+            if not isinstance(record, PlantRecord):
+                raise InvalidArgumentError(f"records[{index}]", "a PlantRecord",
+                                           type(record).__name__)
+            rows.append((
+                record.plant_id,
+                codec.encode(record.spec, "json").decode(),
+                record.epoch,
+                record.last_seq,
+                json.dumps(dict(record.counters), separators=(",", ":")),
+                _encode_observer(packer, record.observer),
+                saved_at,
+            ))
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    conn.executemany(_UPSERT, rows)
+                    conn.execute("COMMIT")
+                except BaseException:
+                    conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(self._path, f"cannot save: {exc}") from exc
+        return len(rows)
+
+    def delete(self, plant_id: str) -> bool:
+        """Forget one plant; True if it was stored."""
+        validate_plant_id(plant_id)
+        with self._lock:
+            try:
+                cursor = self._connection().execute(
+                    "DELETE FROM plants WHERE plant_id = ?", (plant_id,)
+                )
+            except sqlite3.Error as exc:
+                raise StoreError(self._path, f"cannot delete: {exc}") from exc
+            return cursor.rowcount > 0
+
+    def close(self) -> None:
+        """Close the file (idempotent); later calls other than `close` raise StoreError."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
