@@ -127,13 +127,17 @@ def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
     """A key expression over plants: ``wynda/@v1/plant/<pattern>/<topic>``.
 
     `pattern` is ``*`` (every plant), a plant id, or one chunk mixing id characters with ``*``
-    (``motor-*``) — never ``**`` or ``/``, so it cannot escape the topic.
+    (``motor-*``, written ``motor-$*`` in the key expression, Zenoh's spelling of a wildcard
+    inside a chunk) — never ``**`` or ``/``, so it cannot escape the topic.
     """
     if not isinstance(pattern, str) or re.fullmatch(r"[A-Za-z0-9_.*-]{1,128}", pattern) is None \
             or "**" in pattern:
         raise InvalidArgumentError(
             "pattern", "'*', a plant id, or one chunk of id characters and '*'", repr(pattern)
         )
+    if pattern != "*":
+        # Zenoh spells a wildcard inside a chunk `$*` (a bare `*` must be the whole chunk).
+        pattern = pattern.replace("*", "$*")
     return f"{PREFIX}/plant/{pattern}/{_as_topic(topic).value}"
 
 

@@ -261,7 +261,7 @@ class WyndaService:
                     except Exception:  # a bug must not kill the service's only worker
                         log.exception("ingest of %d messages failed", len(messages))
                         result = IngestResult(received=len(messages),
-                                              rejected=len(messages))
+                                              rejected=len(messages))  # messages, not rows
                     self.counters.add(result)
                 self._publish(result)
             if now >= checkpoint_due:

@@ -96,7 +96,7 @@ def error_code(exc: InvalidArgumentError) -> ErrorCode:
         return "bad_payload"
     if expected.startswith("shape") or "(the plant has" in expected:
         return "bad_shape"
-    if "at most" in expected or "limit" in expected:
+    if any(word in expected for word in ("at most", "limit", "less than or equal")):
         return "over_limit"
     return "bad_payload"
 
@@ -217,7 +217,8 @@ class Outgoing:
 
 @dataclass(slots=True)
 class IngestResult:
-    """The counts of one micro-batch and what to publish."""
+    """The counts of one micro-batch and what to publish. Counts are samples (a SampleBatch
+    of K counts K; an undecodable message counts 1)."""
 
     received: int = 0
     applied: int = 0
@@ -527,13 +528,14 @@ class Fleet:
 
     def ingest(self, messages: Sequence[tuple[str, bytes, str]], now: float) -> IngestResult:
         """Apply a micro-batch of ``(plant_id, payload, encoding)`` sample messages."""
-        result = IngestResult(received=len(messages))
+        result = IngestResult()
         by_group: dict[int, tuple[_Group, _Rows]] = {}
         canonical: dict[tuple[int, int, int, bool, bool], list[tuple[Plant, bytes]]] = {}
         plants = self.plants
         for plant_id, payload, encoding in messages:
             plant = plants.get(plant_id)
             if plant is None:
+                result.received += 1
                 result.rejected += 1
                 self._reject(None, plant_id, ErrorReport(
                     code="unknown_plant", plant_id=None, field="plant_id",
@@ -566,10 +568,12 @@ class Fleet:
         try:
             batch = decode_samples_fast(payload, encoding, plant.layout)
         except SchemaError as exc:
+            result.received += 1
             result.rejected += 1
             self._reject(plant, plant.plant_id, report_for(exc, plant.plant_id), now,
                          result.out)
             return
+        result.received += batch.K
         rows = self._rows_for(plant, by_group)
         rows.slots.append(plant.slot)
         rows.counts.append(batch.K)
@@ -591,6 +595,7 @@ class Fleet:
         ok = decoded.ok
         rows = self._rows_for(items[0][0], by_group)
         index = np.flatnonzero(ok)
+        result.received += int(index.size)
         if index.size:
             rows.slots.extend(items[i][0].slot for i in index.tolist())
             rows.counts.extend([1] * index.size)

@@ -179,11 +179,21 @@ def test_zid_builders_refuse_bad_zids(zid: object) -> None:
 def test_plant_wildcard_patterns() -> None:
     assert plant_wildcard(PlantTopic.SAMPLE) == "wynda/@v1/plant/*/sample"
     assert plant_wildcard("model") == "wynda/@v1/plant/*/model"
-    assert plant_wildcard("params", "motor-*") == "wynda/@v1/plant/motor-*/params"
-    assert plant_wildcard("alert", "*-eu.1") == "wynda/@v1/plant/*-eu.1/alert"
+    assert plant_wildcard("params", "motor-*") == "wynda/@v1/plant/motor-$*/params"
+    assert plant_wildcard("alert", "*-eu.1") == "wynda/@v1/plant/$*-eu.1/alert"
     assert plant_wildcard("sample", "motor-7") == plant_key("motor-7", "sample")
     for topic in PlantTopic:
         assert plant_wildcard(topic) == f"wynda/@v1/plant/*/{topic.value}"
+
+
+@pytest.mark.parametrize("pattern", ["*", "motor-*", "*-eu.1", "a*b*c", "motor-7"])
+def test_plant_wildcards_are_zenoh_key_expressions_matching_their_plants(pattern: str) -> None:
+    import zenoh
+
+    expr = zenoh.KeyExpr(plant_wildcard("params", pattern))
+    plant = pattern.replace("*", "x")
+    assert expr.intersects(zenoh.KeyExpr(plant_key(plant, "params")))
+    assert not expr.intersects(zenoh.KeyExpr(plant_key(plant, "alert")))
 
 
 @pytest.mark.parametrize(
