@@ -28,6 +28,20 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def wait_for_listener(endpoint: str, timeout: float = 60.0) -> None:
+    """Block until something accepts TCP connections at ``tcp/127.0.0.1:PORT``."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+
+    def accepting() -> bool:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return True
+        except OSError:
+            return False
+
+    wait_until(accepting, f"a listener on {endpoint}", timeout)
+
+
 def client_config(endpoint: str) -> zenoh.Config:
     config = zenoh.Config()
     config.insert_json5("mode", '"client"')
