@@ -78,6 +78,14 @@ def _reply_format(query: zenoh.Query) -> Format:
     return "msgpack"
 
 
+def _payload_format(query: zenoh.Query) -> Format:
+    """The format of a request's payload (msgpack unless it says JSON)."""
+    try:
+        return codec.format_of(str(query.encoding)) if query.encoding is not None else "msgpack"
+    except SchemaError:
+        return "msgpack"
+
+
 def _plant_of(key: str, topic_suffix: str) -> str:
     """The plant id of a concrete ``wynda/@v1/plant/<id>/…`` key."""
     return key[len(_PLANT_PREFIX) : len(key) - len(topic_suffix)]
@@ -285,15 +293,15 @@ class WyndaService:
         if session is None:
             return
         out = result.out
-        for plant_id, payload in out.params:
+        for plant_id, fmt, payload in out.params:
             session.put(f"{_PLANT_PREFIX}{plant_id}/params", payload,
-                        encoding=codec.MSGPACK_ENCODING,
+                        encoding=codec.encoding_for(fmt),
                         congestion_control=zenoh.CongestionControl.DROP)
-        for plant_id, report in out.errors:
-            self._put_error(plant_id, report)
+        for plant_id, fmt, report in out.errors:
+            self._put_error(plant_id, report, fmt)
         self.counters.params += len(out.params)
 
-    def _put_error(self, plant_id: str, report: ErrorReport) -> None:
+    def _put_error(self, plant_id: str, report: ErrorReport, fmt: Format) -> None:
         session = self._session
         if session is None:
             return
@@ -301,7 +309,7 @@ class WyndaService:
             key = keys.plant_key(plant_id, PlantTopic.ERROR)
         except InvalidArgumentError:
             return  # an id that is no key chunk cannot be answered on a key
-        session.put(key, codec.encode(report), encoding=codec.MSGPACK_ENCODING,
+        session.put(key, codec.encode(report, fmt), encoding=codec.encoding_for(fmt),
                     congestion_control=zenoh.CongestionControl.BLOCK)
         self.counters.errors += 1
 
@@ -367,7 +375,8 @@ class WyndaService:
         replace = (query.parameters.get("replace") or "").lower() in ("true", "1", "yes")
         with self._lock:
             try:
-                outcome = self.fleet.register(plant_id, spec, replace=replace)
+                outcome = self.fleet.register(plant_id, spec, replace=replace,
+                                              format=_payload_format(query))
             except SpecConflictError as exc:
                 self._refuse(query, report_for(exc, plant_id, code="spec_conflict"), fmt)
                 return

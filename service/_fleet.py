@@ -39,7 +39,7 @@ from typing import Final
 import numpy as np
 
 from schemas import codec
-from schemas.codec import SampleLayout, decode_samples_fast
+from schemas.codec import Format, SampleLayout, decode_samples_fast
 from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import validate_plant_id
 from schemas.library import CandidateLibrary
@@ -146,6 +146,7 @@ class Plant:
     epoch: int = 0
     rejected: int = 0
     limiter: _TokenBucket | None = None
+    format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
 
     @property
     def library(self) -> CandidateLibrary | None:
@@ -209,10 +210,11 @@ class _Group:
 
 @dataclass(slots=True)
 class Outgoing:
-    """What one ingest round asks the shell to publish: (plant id, payload) pairs."""
+    """What one ingest round asks the shell to publish: ParamUpdates as (plant id, format,
+    payload) and ErrorReports as (plant id, format, report), in the plant's format."""
 
-    params: list[tuple[str, bytes]] = field(default_factory=list)
-    errors: list[tuple[str, ErrorReport]] = field(default_factory=list)
+    params: list[tuple[str, Format, bytes]] = field(default_factory=list)
+    errors: list[tuple[str, Format, ErrorReport]] = field(default_factory=list)
 
 
 @dataclass(slots=True)
@@ -269,6 +271,7 @@ class _Entry:
     counters: dict[str, int]
     bank: ObserverBank  # a copy, shared by the entries of one shape
     slot: int
+    format: Format
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,7 +287,7 @@ class Checkpoint:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [
             PlantRecord(e.plant_id, e.spec, e.epoch, e.last_seq, e.counters,
-                        e.bank.get(e.slot).snapshot())
+                        e.bank.get(e.slot).snapshot(), e.format)
             for e in self.entries
         ]
 
@@ -319,8 +322,8 @@ class Fleet:
             raise UnknownPlantError("plant_id", "a registered plant", repr(plant_id)[:140])
         return plant
 
-    def register(self, plant_id: str, spec: PlantSpec, *, replace: bool = False
-                 ) -> RegisterOutcome:
+    def register(self, plant_id: str, spec: PlantSpec, *, replace: bool = False,
+                 format: Format = "msgpack") -> RegisterOutcome:
         """Create a plant, or keep it (same spec), or replace it (``replace=True``).
 
         Raises:
@@ -332,6 +335,7 @@ class Fleet:
         existing = self.plants.get(plant_id)
         if existing is not None:
             if existing.spec_key == spec_key:
+                existing.format = format
                 return RegisterOutcome(existing, created=False, replaced=False)
             if not replace:
                 raise SpecConflictError(
@@ -341,23 +345,25 @@ class Fleet:
             epoch = existing.epoch + 1
             watermark = int(existing.group.last_seq[existing.slot])
             self._remove(existing)
-            plant = self._create(plant_id, spec, spec_key, epoch)
+            plant = self._create(plant_id, spec, spec_key, epoch, format)
             plant.group.last_seq[plant.slot] = watermark  # epochs do not restart seq (rule 5)
             return RegisterOutcome(plant, created=True, replaced=True)
         if len(self.plants) >= self.max_plants:
             raise FleetFullError("plants", f"at most {self.max_plants} registered plants",
                                  f"{len(self.plants)} registered")
-        return RegisterOutcome(self._create(plant_id, spec, spec_key, 0), created=True,
+        return RegisterOutcome(self._create(plant_id, spec, spec_key, 0, format), created=True,
                                replaced=False)
 
-    def _create(self, plant_id: str, spec: PlantSpec, spec_key: bytes, epoch: int) -> Plant:
+    def _create(self, plant_id: str, spec: PlantSpec, spec_key: bytes, epoch: int,
+                format: Format) -> Plant:
         group = self.groups.get((spec.n, spec.p))
         if group is None:
             group = self.groups[(spec.n, spec.p)] = _Group(spec.n, spec.p)
         slot = group.add(observer_from_spec(spec))
         layout = SampleLayout.of(spec)
         kind = (layout.n, layout.m, layout.p, layout.library, layout.inputs_required)
-        plant = Plant(plant_id, spec, spec_key, layout, kind, group, slot, epoch)
+        plant = Plant(plant_id, spec, spec_key, layout, kind, group, slot, epoch,
+                      format=format)
         self._configure_slot(plant)
         group.plants[slot] = plant
         self.plants[plant_id] = plant
@@ -470,13 +476,14 @@ class Fleet:
                 "awaiting_x0": int(group.awaiting_x0[slot]),
             }
             entries.append(_Entry(plant_id, plant.spec, plant.epoch, self.last_seq(plant),
-                                  counters, bank, slot))
+                                  counters, bank, slot, plant.format))
         return Checkpoint(entries)
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""
         spec_key = codec.encode(record.spec, "json")
-        plant = self._create(record.plant_id, record.spec, spec_key, record.epoch)
+        plant = self._create(record.plant_id, record.spec, spec_key, record.epoch,
+                             record.format)
         group, slot = plant.group, plant.slot
         try:
             group.bank.set(slot, WyNDAObserver.from_snapshot(record.observer))
@@ -513,11 +520,12 @@ class Fleet:
                 found = self._unknown[plant_id] = _TokenBucket(self.error_burst, now)
             limiter = found
         before = limiter.suppressed
+        fmt: Format = plant.format if plant is not None else "msgpack"
         if limiter.take(self.error_rate, self.error_burst, now):
             limiter.suppressed = 0
-            out.errors.append((plant_id, report))
+            out.errors.append((plant_id, fmt, report))
         elif before == 0:
-            out.errors.append((plant_id, ErrorReport(
+            out.errors.append((plant_id, fmt, ErrorReport(
                 code="rate_limited", plant_id=plant_id if plant is not None else None,
                 message=f"more than {self.error_rate:g} error reports/s for this plant: "
                         "further reports are suppressed for a while (every rejected sample "
@@ -823,11 +831,23 @@ class Fleet:
         group.last_publish[slots[rows]] = now
         for row in rows.tolist():
             plant = group.plants[int(slots[row])]
-            out.params.append((plant.plant_id, encode_param_update(
-                plant.plant_id, plant.epoch, int(seq[row]), float(t[row]),
-                step.theta_hat[row], step.theta_std[row], step.x_hat[row],
-                step.innovation[row], float(step.nis[row]),
-            )))
+            values = (plant.plant_id, plant.epoch, int(seq[row]), float(t[row]),
+                      step.theta_hat[row], step.theta_std[row], step.x_hat[row],
+                      step.innovation[row], float(step.nis[row]))
+            if plant.format == "msgpack":
+                out.params.append((plant.plant_id, "msgpack", encode_param_update(*values)))
+            else:
+                out.params.append((plant.plant_id, plant.format, codec.encode(
+                    _param_update(*values), plant.format)))
+
+
+def _param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np.ndarray,
+                  theta_std: np.ndarray, x_hat: np.ndarray, innovation: np.ndarray,
+                  nis: float) -> ParamUpdate:
+    return ParamUpdate(
+        plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta.copy(),
+        theta_std=theta_std.copy(), x_hat=x_hat.copy(), innovation=innovation.copy(), nis=nis,
+    )
 
 
 def encode_param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np.ndarray,
@@ -837,7 +857,5 @@ def encode_param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np
     direct = getattr(codec, "encode_param_update", None)
     if direct is not None:
         return bytes(direct(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation, nis))
-    return codec.encode(ParamUpdate(
-        plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta.copy(),
-        theta_std=theta_std.copy(), x_hat=x_hat.copy(), innovation=innovation.copy(), nis=nis,
-    ))
+    return codec.encode(_param_update(plant_id, epoch, seq, t, theta, theta_std, x_hat,
+                                      innovation, nis))

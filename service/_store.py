@@ -40,6 +40,7 @@ import msgpack
 import numpy as np
 
 from schemas import codec
+from schemas.codec import Format
 from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import validate_plant_id
 from schemas.messages import PlantSpec
@@ -64,20 +65,25 @@ CREATE TABLE plants (
     last_seq INTEGER,
     counters TEXT NOT NULL,
     observer BLOB NOT NULL,
+    format   TEXT NOT NULL,
     saved_at REAL NOT NULL
 )"""
-_COLUMNS: Final = ("plant_id", "spec", "epoch", "last_seq", "counters", "observer", "saved_at")
+_COLUMNS: Final = ("plant_id", "spec", "epoch", "last_seq", "counters", "observer", "format",
+                   "saved_at")
 _UPSERT: Final = (
-    "INSERT INTO plants (plant_id, spec, epoch, last_seq, counters, observer, saved_at) "
-    "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plant_id) DO UPDATE SET "
+    "INSERT INTO plants (plant_id, spec, epoch, last_seq, counters, observer, format, saved_at) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plant_id) DO UPDATE SET "
     "spec = excluded.spec, epoch = excluded.epoch, last_seq = excluded.last_seq, "
-    "counters = excluded.counters, observer = excluded.observer, saved_at = excluded.saved_at"
+    "counters = excluded.counters, observer = excluded.observer, format = excluded.format, "
+    "saved_at = excluded.saved_at"
 )
 _SELECT: Final = (
-    "SELECT plant_id, spec, epoch, last_seq, counters, observer FROM plants ORDER BY plant_id"
+    "SELECT plant_id, spec, epoch, last_seq, counters, observer, format FROM plants "
+    "ORDER BY plant_id"
 )
+_FORMATS: Final = ("msgpack", "json")
 
-_Row = tuple[str, str, int, int | None, str, bytes, float]
+_Row = tuple[str, str, int, int | None, str, bytes, str, float]
 
 
 # --- records ---------------------------------------------------------------------------------
@@ -100,6 +106,7 @@ class PlantRecord:
     last_seq: int | None
     counters: Mapping[str, int]
     observer: Mapping[str, Any]
+    format: Format = "msgpack"  # the encoding the plant registered with (its replies, params)
 
     def __post_init__(self) -> None:
         validate_plant_id(self.plant_id)
@@ -109,6 +116,8 @@ class PlantRecord:
         if self.last_seq is not None:
             _check_int(self.last_seq, "last_seq")
         object.__setattr__(self, "counters", MappingProxyType(_checked_counters(self.counters)))
+        if self.format not in _FORMATS:
+            raise InvalidArgumentError("format", "'msgpack' or 'json'", _short(self.format))
         if not isinstance(self.observer, Mapping):
             raise InvalidArgumentError("observer", "a mapping (WyNDAObserver.snapshot())",
                                        type(self.observer).__name__)
@@ -376,7 +385,7 @@ class Store:
         return [self._record(row, specs) for row in rows]
 
     def _record(self, row: tuple[Any, ...], specs: dict[object, PlantSpec]) -> PlantRecord:
-        plant_id, spec_text, epoch, last_seq, counters_text, blob = row
+        plant_id, spec_text, epoch, last_seq, counters_text, blob, fmt = row
 
         def fail(field: str, reason: object) -> StoreError:
             return StoreError(self._path, f"plant {plant_id!r}: field {field!r}: {reason}")
@@ -418,7 +427,9 @@ class Store:
         if (restored.n_states, restored.n_params) != (spec.n, spec.p):
             raise fail("observer", f"shape (n, p) = {(restored.n_states, restored.n_params)} "
                                    f"does not match the spec's {(spec.n, spec.p)}")
-        return PlantRecord(plant_id, spec, epoch, last_seq, counters, observer)
+        if fmt not in _FORMATS:
+            raise fail("format", f"expected 'msgpack' or 'json', got {_short(fmt)}")
+        return PlantRecord(plant_id, spec, epoch, last_seq, counters, observer, fmt)
 
     def save(self, records: Iterable[PlantRecord]) -> int:
         """Insert or replace every record, all in one transaction; the number saved.
@@ -446,6 +457,7 @@ class Store:
                 record.last_seq,
                 json.dumps(dict(record.counters), separators=(",", ":")),
                 _encode_observer(packer, record.observer),
+                record.format,
                 saved_at,
             ))
         with self._lock:

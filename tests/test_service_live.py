@@ -358,3 +358,30 @@ def test_store_holds_registered_plants(live: tuple[WyndaService, str],
             return bool(rows.fetchall())
 
     wait_until(stored, "the registration to reach SQLite")
+
+
+def test_a_json_device_gets_json_back(session: zenoh.Session) -> None:
+    spec = PlantSpec(n_states=1, n_params=1, dt=0.1, publish=PublishSettings(every=5,
+                                                                            max_rate_hz=None))
+    (reply,) = query(session, keys.plant_key("json-1", "register"), codec.encode(spec, "json"),
+                     encoding=codec.JSON_ENCODING)
+    assert reply.encoding.startswith("application/json")
+    assert json.loads(reply.payload)["plant_id"] == "json-1"
+    params = Collector(session, keys.plant_key("json-1", "params"))
+    errors = Collector(session, keys.plant_key("json-1", "error"))
+    try:
+        pub = session.declare_publisher(keys.plant_key("json-1", "sample"),
+                                        encoding=codec.JSON_ENCODING,
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        for k in range(10):
+            pub.put(json.dumps({"seq": k, "t": 0.1 * k, "y": [0.1 * k], "psi": [[0.1]]}))
+        pub.put(json.dumps({"seq": 10, "t": 1.0, "y": [1.0, 2.0], "psi": [[0.1], [0.1]]}))
+        pub.undeclare()
+        wait_until(lambda: len(params.items) == 2 and errors.items, "JSON params and error")
+        updates = [json.loads(payload) for _, payload in params.items]
+        assert [u["seq"] for u in updates] == [4, 9]
+        (_, error_payload), = errors.items
+        assert json.loads(error_payload)["field"] == "y"
+    finally:
+        params.close()
+        errors.close()
