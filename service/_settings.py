@@ -126,7 +126,9 @@ class ServiceSettings(BaseSettings):
     queue_size: int = Field(200_000, ge=1, description="ingest queue capacity, in messages")
     batch_max: int = Field(8192, ge=1, description="max messages per worker micro-batch")
     batch_wait_ms: float = Field(
-        2.0, gt=0, allow_inf_nan=False, description="max wait to fill a micro-batch, ms"
+        2.0, gt=0, allow_inf_nan=False,
+        description="longest the idle worker sleeps between queue checks, ms (an arriving "
+        "sample wakes it at once)",
     )
     snapshot_interval_s: float = Field(
         10.0, gt=0, allow_inf_nan=False, description="period of the snapshot to SQLite, s"

@@ -86,6 +86,10 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--batch-max", "batch_max", "N", int),
     Flag("--batch-wait-ms", "batch_wait_ms", "MS", float),
     Flag("--snapshot-interval", "snapshot_interval_s", "S", float),
+    Flag("--error-reports-per-s", "error_reports_per_s", "R", float),
+    Flag("--error-burst", "error_burst", "N", int),
+    Flag("--max-plants", "max_plants", "N", int),
+    Flag("--stats-interval", "stats_interval_s", "S", float),
     Flag("--log-level", "log_level", "LEVEL"),
 )
 """The settings a ``serve`` flag can set; the rest come from the environment or the TOML file."""
