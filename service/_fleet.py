@@ -38,7 +38,7 @@ from typing import Final
 
 import numpy as np
 
-from schemas import codec
+from schemas import codec, limits
 from schemas.codec import Format, SampleLayout, decode_samples_fast
 from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import validate_plant_id
@@ -65,6 +65,7 @@ __all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome",
 
 _NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
+_ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
 
 
 def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAObserver:
@@ -177,10 +178,11 @@ class _Group:
         self.innovation = np.zeros((cap, n))
         self.nis = np.zeros(cap)
         self.dirty = np.zeros(cap, dtype=bool)  # stepped since the last checkpoint
+        self.posterior = np.zeros(cap, dtype=bool)  # x_hat holds x̂(k|k) of a step this run
 
     _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps",
                       "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
-                      "x_hat", "theta", "theta_std", "innovation", "nis", "dirty")
+                      "x_hat", "theta", "theta_std", "innovation", "nis", "dirty", "posterior")
 
     def _fit(self) -> None:
         """Grow the per-slot arrays to the bank's capacity (the bank doubles when full)."""
@@ -205,6 +207,7 @@ class _Group:
             getattr(self, name)[slot] = 0
         self.last_publish[slot] = -math.inf
         self.awaiting_x0[slot] = False
+        self.posterior[slot] = False
         self.psi_group[slot] = -1
 
 
@@ -260,6 +263,7 @@ class _Rows:
     u: list[np.ndarray | None] = field(default_factory=list)
     psi: list[np.ndarray | None] = field(default_factory=list)
     counts: list[int] = field(default_factory=list)
+    arrival: list[np.ndarray] = field(default_factory=list)  # message index · stride + row
 
 
 @dataclass(frozen=True, slots=True)
@@ -342,11 +346,16 @@ class Fleet:
                     "spec", "the registered spec (or register with replace=true)",
                     "a different spec",
                 )
-            epoch = existing.epoch + 1
-            watermark = int(existing.group.last_seq[existing.slot])
+            old_group, old_slot = existing.group, existing.slot
+            kept = {name: int(getattr(old_group, name)[old_slot])
+                    for name in ("last_seq", "applied", "duplicates", "gaps")}
+            rejected = existing.rejected
             self._remove(existing)
-            plant = self._create(plant_id, spec, spec_key, epoch, format)
-            plant.group.last_seq[plant.slot] = watermark  # epochs do not restart seq (rule 5)
+            plant = self._create(plant_id, spec, spec_key, existing.epoch + 1, format)
+            # Epochs do not restart seq (rule 5), nor the plant's counters.
+            for name, value in kept.items():
+                getattr(plant.group, name)[plant.slot] = value
+            plant.rejected = rejected
             return RegisterOutcome(plant, created=True, replaced=True)
         if len(self.plants) >= self.max_plants:
             raise FleetFullError("plants", f"at most {self.max_plants} registered plants",
@@ -406,6 +415,7 @@ class Fleet:
         group, slot = plant.group, plant.slot
         group.bank.set(slot, observer_from_spec(plant.spec))
         group.awaiting_x0[slot] = plant.spec.x0 is None
+        group.posterior[slot] = False
         plant.epoch += 1
         self.dirty.add(plant_id)
         return plant
@@ -431,7 +441,7 @@ class Fleet:
             f"theta[{i}]" for i in range(spec.p)
         ]
         equations = list(lib.equations_text(theta)) if lib is not None else []
-        x_hat = group.x_hat[slot].copy() if group.applied[slot] else observer.x_pred
+        x_hat = group.x_hat[slot].copy() if group.posterior[slot] else observer.x_pred
         return ModelSnapshot(
             plant_id=plant.plant_id, epoch=plant.epoch, spec=spec, theta=theta,
             theta_std=observer.theta_std, x_hat=x_hat, term_names=names, equations=equations,
@@ -538,9 +548,9 @@ class Fleet:
         """Apply a micro-batch of ``(plant_id, payload, encoding)`` sample messages."""
         result = IngestResult()
         by_group: dict[int, tuple[_Group, _Rows]] = {}
-        canonical: dict[tuple[int, int, int, bool, bool], list[tuple[Plant, bytes]]] = {}
+        canonical: dict[tuple[int, int, int, bool, bool], list[tuple[Plant, bytes, int]]] = {}
         plants = self.plants
-        for plant_id, payload, encoding in messages:
+        for arrival, (plant_id, payload, encoding) in enumerate(messages):
             plant = plants.get(plant_id)
             if plant is None:
                 result.received += 1
@@ -555,9 +565,9 @@ class Fleet:
                 found = canonical.get(plant.kind)
                 if found is None:
                     found = canonical[plant.kind] = []
-                found.append((plant, payload))
+                found.append((plant, payload, arrival))
                 continue
-            self._decode_one(plant, payload, encoding, by_group, result, now)
+            self._decode_one(plant, payload, encoding, arrival, by_group, result, now)
         for items in canonical.values():
             self._decode_canonical(items[0][0].layout, items, by_group, result, now)
         for group, rows in by_group.values():
@@ -570,7 +580,7 @@ class Fleet:
             entry = by_group[id(plant.group)] = (plant.group, _Rows())
         return entry[1]
 
-    def _decode_one(self, plant: Plant, payload: bytes, encoding: str,
+    def _decode_one(self, plant: Plant, payload: bytes, encoding: str, arrival: int,
                     by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
                     now: float) -> None:
         try:
@@ -585,21 +595,23 @@ class Fleet:
         rows = self._rows_for(plant, by_group)
         rows.slots.append(plant.slot)
         rows.counts.append(batch.K)
+        rows.arrival.append(arrival * _ARRIVAL_STRIDE + np.arange(batch.K))
         rows.seq.append(batch.seq)
         rows.t.append(batch.t)
         rows.y.append(batch.y)
         rows.u.append(batch.u)
         rows.psi.append(batch.psi)
 
-    def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes]],
+    def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes, int]],
                           by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
                           now: float) -> None:
         decoder = getattr(codec, "decode_canonical_samples", None)
         if decoder is None or len(items) < 8:
-            for plant, payload in items:
-                self._decode_one(plant, payload, codec.MSGPACK_ENCODING, by_group, result, now)
+            for plant, payload, arrival in items:
+                self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group,
+                                 result, now)
             return
-        decoded = decoder([payload for _, payload in items], layout)
+        decoded = decoder([payload for _, payload, _ in items], layout)
         ok = decoded.ok
         rows = self._rows_for(items[0][0], by_group)
         index = np.flatnonzero(ok)
@@ -607,14 +619,17 @@ class Fleet:
         if index.size:
             rows.slots.extend(items[i][0].slot for i in index.tolist())
             rows.counts.extend([1] * index.size)
+            rows.arrival.append(
+                np.array([items[i][2] for i in index.tolist()]) * _ARRIVAL_STRIDE)
             rows.seq.append(decoded.seq[index])
             rows.t.append(decoded.t[index])
             rows.y.append(decoded.y[index])
             rows.u.append(None if decoded.u is None else decoded.u[index])
             rows.psi.append(None if decoded.psi is None else decoded.psi[index])
         for i in np.flatnonzero(~ok).tolist():
-            plant, payload = items[i]
-            self._decode_one(plant, payload, codec.MSGPACK_ENCODING, by_group, result, now)
+            plant, payload, arrival = items[i]
+            self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group, result,
+                             now)
 
     def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float) -> None:
         """Order, deduplicate, build Ψ, step in rounds and schedule publishing for one group."""
@@ -638,8 +653,9 @@ class Fleet:
             offset += k
         U = self._inputs(rows)
 
-        # Arrival order within each plant: a stable sort by slot keeps it.
-        order = np.argsort(slots, kind="stable")
+        # Each plant's rows in arrival order (messages decoded by different paths are
+        # collected out of order; the arrival key restores it).
+        order = np.lexsort((np.concatenate(rows.arrival), slots))
         slots, seq = slots[order], seq[order]
         starts = np.ones(total, dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
@@ -664,11 +680,12 @@ class Fleet:
         if jump.any():
             np.add.at(group.gaps, slots, jump)
             result.gaps += int(jump.sum())
-            for slot in np.unique(slots[jump > 0]).tolist():
-                plant = group.plants[slot]
-                first = int(seq[(slots == slot) & (jump > 0)][0])
-                missing = int(jump[slots == slot].sum())
-                self._reject_gap(plant, first, missing, now, result.out)
+            for row in np.flatnonzero(jump > 0).tolist():
+                self._reject_gap(group.plants[int(slots[row])], int(seq[row]), int(jump[row]),
+                                 now, result.out)
+            group.dirty[slots[jump > 0]] = True
+        if n_dup:
+            group.dirty[slots[dup]] = True  # the counters changed: the store must learn it
 
         keep = np.flatnonzero(applied)
         if keep.size == 0:
@@ -707,6 +724,7 @@ class Fleet:
         last = ok_rows[::-1][np.unique(done[::-1], return_index=True)[1]]
         s_last = slots[last]
         group.x_hat[s_last] = step.x_hat[last]
+        group.posterior[s_last] = True
         group.theta[s_last] = step.theta_hat[last]
         group.theta_std[s_last] = step.theta_std[last]
         group.innovation[s_last] = step.innovation[last]
