@@ -133,6 +133,15 @@ class _TokenBucket:
 
 
 @dataclass(slots=True)
+class _SharedSpec:
+    spec: PlantSpec
+    key: bytes
+    layout: SampleLayout
+    kind: tuple[int, int, int, bool, bool]
+    users: int = 0
+
+
+@dataclass(slots=True)
 class Plant:
     """One registered plant: what rarely changes lives here, what every sample touches lives
     in its `_Group`'s arrays at index `slot`."""
@@ -309,6 +318,7 @@ class Fleet:
         self._psi_groups: dict[tuple[bytes, float], int] = {}
         self._psi_libs: list[tuple[CandidateLibrary, float]] = []
         self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
+        self._specs: dict[bytes, _SharedSpec] = {}
         self.unknown_rejected = 0
         self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
 
@@ -369,10 +379,17 @@ class Fleet:
         if group is None:
             group = self.groups[(spec.n, spec.p)] = _Group(spec.n, spec.p)
         slot = group.add(observer_from_spec(spec))
-        layout = SampleLayout.of(spec)
-        kind = (layout.n, layout.m, layout.p, layout.library, layout.inputs_required)
-        plant = Plant(plant_id, spec, spec_key, layout, kind, group, slot, epoch,
-                      format=format)
+        # Plants registered with equal specs share one spec, key and layout: a fleet of
+        # identical devices then costs its bank row and bookkeeping, not 10⁴ spec copies.
+        shared = self._specs.get(spec_key)
+        if shared is None:
+            layout = SampleLayout.of(spec)
+            shared = _SharedSpec(spec, spec_key, layout, (layout.n, layout.m, layout.p,
+                                                          layout.library, layout.inputs_required))
+            self._specs[spec_key] = shared
+        shared.users += 1
+        plant = Plant(plant_id, shared.spec, shared.key, shared.layout, shared.kind, group,
+                      slot, epoch, format=format)
         self._configure_slot(plant)
         group.plants[slot] = plant
         self.plants[plant_id] = plant
@@ -395,6 +412,10 @@ class Fleet:
             group.psi_group[slot] = gid
 
     def _remove(self, plant: Plant) -> None:
+        shared = self._specs[plant.spec_key]
+        shared.users -= 1
+        if shared.users == 0:
+            del self._specs[plant.spec_key]
         group = plant.group
         group.bank.remove(plant.slot)
         group.clear_slot(plant.slot)
