@@ -133,6 +133,7 @@ class WyndaService:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._writes: queue.Queue[Any] = queue.Queue()
+        self._full_checkpoint = False  # set by the writer when a save failed
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
@@ -186,6 +187,11 @@ class WyndaService:
                  "%d plants restored", self._zid, s.zenoh_mode, ", ".join(s.listen) or "-",
                  ", ".join(s.connect) or "-", self._store.path, restored)
 
+    @property
+    def running(self) -> bool:
+        """Whether the service is started and its worker and writer threads are alive."""
+        return self._session is not None and all(t.is_alive() for t in self._threads)
+
     def _restore(self, records: list[PlantRecord]) -> int:
         for record in records:
             try:
@@ -212,6 +218,9 @@ class WyndaService:
         self._writes.put(final)
         self._writes.put(_STOP)
         writer.join()
+        if not self._writes.empty():  # the writer died: save here rather than lose state
+            assert self._store is not None
+            self._store.save(final.records())
         for entity in self._declared[1:]:
             entity.undeclare()
         self._declared = []
@@ -271,11 +280,15 @@ class WyndaService:
                         result = IngestResult(received=len(messages),
                                               rejected=len(messages))  # messages, not rows
                     self.counters.add(result)
-                self._publish(result)
+                try:
+                    self._publish(result)
+                except zenoh.ZError as exc:  # e.g. the session closing under us
+                    log.error("publishing %d updates failed: %s", len(result.out.params), exc)
             if now >= checkpoint_due:
                 checkpoint_due = now + s.snapshot_interval_s
+                full, self._full_checkpoint = self._full_checkpoint, False
                 with self._lock:
-                    self._writes.put(self.fleet.checkpoint(dirty_only=True))
+                    self._writes.put(self.fleet.checkpoint(dirty_only=not full))
             if now >= log_due:
                 log_due = now + s.stats_interval_s
                 t0, received0, applied0 = last_log
@@ -329,8 +342,9 @@ class WyndaService:
                         store.save(job.records())
                 elif isinstance(job, str):
                     store.delete(job)
-            except (StoreError, OSError) as exc:
-                log.error("store write failed (will retry with the next checkpoint): %s", exc)
+            except Exception:  # the writer must outlive a bad write; the next one retries
+                log.exception("store write failed: the next checkpoint saves every plant")
+                self._full_checkpoint = True
 
     # --- queries ----------------------------------------------------------------------------
 
@@ -476,7 +490,8 @@ class WyndaService:
 
 
 def serve(settings: ServiceSettings) -> int:
-    """Run a service until SIGINT or SIGTERM; 0 on a clean stop, 1 if it cannot start."""
+    """Run a service until SIGINT or SIGTERM; 0 on a clean stop, 1 if it cannot start or a
+    thread of it died."""
     service = WyndaService(settings)
     try:
         service.start()
@@ -490,11 +505,15 @@ def serve(settings: ServiceSettings) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
     try:
         while not stop.wait(0.5):
-            pass
+            if not service.running:
+                log.error("a service thread died: stopping")
+                code = 1
+                break
     finally:
         service.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return 0
+    return code
