@@ -8,8 +8,12 @@ of `--repeats` timed runs (each of many calls) and the spread of those runs (min
 decode + validate of one Sample through the model path (``decode`` + ``PlantSpec.check_sample``)
 and the fast path (``decode_sample_fast``, given the PlantSpec and given a precomputed
 SampleLayout), the same for a 1,000-sample SampleBatch (µs per sample), and encode.
+Then the service's hot paths (msgpack only): 2,000 single-Sample messages of as many plants
+(seq of mixed widths) decoded one by one and at once (``decode_canonical_samples``), µs per
+sample; and a ParamUpdate encoded through the model, directly (``encode_param_update``) and
+1,000 at once (``encode_param_updates``, µs per message).
 Targets (issue "wire contract"): single Sample ≤ 3 µs, batch ≤ 0.1 µs/sample, fast path,
-msgpack.
+msgpack; 2,000 singles at once ≤ 0.3 µs/sample; a direct ParamUpdate ≤ 2 µs.
 """
 
 from __future__ import annotations
@@ -31,13 +35,31 @@ from schemas.codec import (
     SampleLayout,
     decode,
     decode_batch_fast,
+    decode_canonical_samples,
     decode_sample_fast,
     encode,
+    encode_param_update,
+    encode_param_updates,
     encoding_for,
 )
-from schemas.messages import PlantSpec, Sample, SampleBatch
+from schemas.messages import ParamUpdate, PlantSpec, Sample, SampleBatch
 
-TARGETS = {("decode single", "fast (PlantSpec)"): 3.0, ("decode batch", "fast (PlantSpec)"): 0.1}
+TARGETS = {("decode single", "fast (PlantSpec)"): 3.0, ("decode batch", "fast (PlantSpec)"): 0.1,
+           ("decode 2000 singles", "decode_canonical_samples"): 0.3,
+           ("encode ParamUpdate", "encode_param_update"): 2.0}
+SINGLES = 2000  # messages of the "decode 2000 singles" case
+UPDATES = 1000  # rows of encode_param_updates
+#: Items one call of a case handles (its time is divided by this; 0: the batch's K), and the
+#: unit printed; other cases handle one message.
+PER: dict[str, tuple[int, str]] = {"decode batch": (0, "per sample"),
+                                   "encode batch": (0, "per sample"),
+                                   "decode 2000 singles": (SINGLES, "per sample")}
+
+
+def per_call(case: str, path: str) -> tuple[int, str]:
+    if path.startswith("×"):  # a vectorised encoder: µs per message
+        return UPDATES, "per message"
+    return PER.get(case, (1, "per message"))
 
 
 def timed(fn: Callable[[], object], calls: int, repeats: int, per: int) -> tuple[float, ...]:
@@ -89,7 +111,46 @@ def cases(K: int) -> dict[tuple[str, str], dict[str, Callable[[], object]]]:
         }
         for key, fn in rows.items():
             out.setdefault(key, {})[fmt] = fn
+    out.update(hot_paths(rng, layout))
     return out
+
+
+def hot_paths(rng: np.random.Generator, layout: SampleLayout
+              ) -> dict[tuple[str, str], dict[str, Callable[[], object]]]:
+    """The service's msgpack-only cases: many single Samples, and ParamUpdates."""
+    enc = encoding_for("msgpack")
+    singles = [encode(Sample(seq=int(seq), t=0.01 * i, y=rng.normal(size=2),
+                             psi=rng.normal(size=(2, 6))))
+               for i, seq in enumerate(rng.integers(0, 2**20, SINGLES))]
+
+    def one_by_one() -> None:
+        for payload in singles:
+            decode_sample_fast(payload, enc, layout)
+
+    def at_once() -> None:
+        assert decode_canonical_samples(singles, layout).ok.all()
+
+    n, p = 2, 6
+    ids = [f"plant-{i:05d}" for i in range(UPDATES)]
+    columns = (np.arange(UPDATES) % 3, 100_000 + 10 * np.arange(UPDATES), rng.normal(size=UPDATES),
+               rng.normal(size=(UPDATES, p)), rng.random((UPDATES, p)),
+               rng.normal(size=(UPDATES, n)), rng.normal(size=(UPDATES, n)), rng.random(UPDATES))
+    row = ("plant-00007", 1, 123_456, 1234.56, *(c[7] for c in columns[3:7]), 0.8)
+    fields = dict(zip(("plant_id", "epoch", "seq", "t", "theta", "theta_std", "x_hat",
+                       "innovation", "nis"), row, strict=True))
+    update = ParamUpdate(**fields)
+    assert encode_param_update(*row) == encode(update)
+    return {
+        ("decode 2000 singles", "decode_sample_fast ×N"): {"msgpack": one_by_one},
+        ("decode 2000 singles", "decode_canonical_samples"): {"msgpack": at_once},
+        ("encode ParamUpdate", "model + encode"): {
+            "msgpack": lambda: encode(ParamUpdate(**fields))},
+        ("encode ParamUpdate", "encode (built model)"): {"msgpack": lambda: encode(update)},
+        ("encode ParamUpdate", "encode_param_update"): {
+            "msgpack": lambda: encode_param_update(*row)},
+        ("encode ParamUpdate", f"×{UPDATES} at once"): {
+            "msgpack": lambda: encode_param_updates(ids, *columns)},
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,22 +164,26 @@ def main(argv: list[str] | None = None) -> int:
     K = 1000
     print(f"wynda codec benchmark — Python {platform.python_version()}, numpy {np.__version__}, "
           f"{platform.machine()}; (2, 6) plant, batch K = {K}; median [min-max] of {repeats} runs")
-    header = f"{'case':15s} {'path':21s} {'msgpack µs':>24s} {'JSON µs':>24s}  unit"
+    header = f"{'case':19s} {'path':25s} {'msgpack µs':>24s} {'JSON µs':>24s}  unit"
     print(header)
     print("-" * len(header))
     results: dict[tuple[str, str, str], float] = {}
     for (case, path), by_format in cases(K).items():
-        batchy = "batch" in case
+        per, unit = per_call(case, path)
+        per = per or K
+        batchy = per > 1
         cells = []
         for fmt in ("msgpack", "json"):
+            if fmt not in by_format:
+                cells.append("—")
+                continue
             calls = batch_calls if batchy else single_calls
-            if fmt == "json" or path == "model path":
+            if fmt == "json" or path.startswith("model"):
                 calls = max(1, calls // (4 if batchy else 5))
-            median, low, high = timed(by_format[fmt], calls, repeats, K if batchy else 1)
+            median, low, high = timed(by_format[fmt], calls, repeats, per)
             results[(case, path, fmt)] = median
             cells.append(f"{median:8.3f} [{low:7.3f}-{high:7.3f}]")
-        unit = "per sample" if batchy else "per message"
-        print(f"{case:15s} {path:21s} {cells[0]:>24s} {cells[1]:>24s}  {unit}")
+        print(f"{case:19s} {path:25s} {cells[0]:>24s} {cells[1]:>24s}  {unit}")
     print()
     for (case, path), target in TARGETS.items():
         got = results[(case, path, "msgpack")]

@@ -5,14 +5,18 @@ identically by a device that sends it and by the service that builds it from y a
 """
 
 from schemas.codec import (
+    CanonicalSamples,
     FastBatch,
     FastSample,
     SampleLayout,
     decode,
     decode_batch_fast,
+    decode_canonical_samples,
     decode_sample_fast,
     decode_samples_fast,
     encode,
+    encode_param_update,
+    encode_param_updates,
     encoding_for,
     format_of,
 )
@@ -21,6 +25,7 @@ from schemas.library import CandidateLibrary, default_names, polynomial_terms
 
 __all__ = [
     "CandidateLibrary",
+    "CanonicalSamples",
     "FastBatch",
     "FastSample",
     "InvalidArgumentError",
@@ -30,10 +35,13 @@ __all__ = [
     "WyndaError",
     "decode",
     "decode_batch_fast",
+    "decode_canonical_samples",
     "decode_sample_fast",
     "decode_samples_fast",
     "default_names",
     "encode",
+    "encode_param_update",
+    "encode_param_updates",
     "encoding_for",
     "format_of",
     "polynomial_terms",

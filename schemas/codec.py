@@ -15,6 +15,12 @@ Public API
     ``PlantSpec.check_sample`` / ``check_batch``. Anything the fast checks do not accept outright
     is handed to that model path, so the fast path accepts and refuses the same payloads with the
     same errors; it is only faster on the accepted ones.
+``decode_canonical_samples(payloads, layout) -> CanonicalSamples``
+    Many single-Sample msgpack payloads of one plant layout at once, vectorised; decodes the
+    rows in the exact layout :func:`encode` writes (the rest is left to the per-message path).
+``encode_param_update(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation, nis)``
+    ``encode(ParamUpdate(...))`` without the model: the same bytes, the same refusals.
+    ``encode_param_updates`` does N of them at once from (N, ·) columns.
 
 Every problem with a payload (bytes, encoding, types, shapes, limits) raises
 :class:`schemas.errors.SchemaError` with ``argument`` = the dotted path of the offending field
@@ -107,9 +113,10 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import re
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final, Literal, NamedTuple, TypeVar, cast
 
 import msgpack
@@ -120,7 +127,8 @@ from pydantic_core import PydanticSerializationError
 
 from schemas import limits
 from schemas.errors import InvalidArgumentError, SchemaError
-from schemas.messages import Message, PlantSpec, Sample, SampleBatch
+from schemas.keys import PLANT_ID_PATTERN
+from schemas.messages import Message, ParamUpdate, PlantSpec, Sample, SampleBatch
 
 __all__ = [
     "EXT_ARRAY",
@@ -132,15 +140,19 @@ __all__ = [
     "MAX_NDIM",
     "MAX_STR_BYTES",
     "MSGPACK_ENCODING",
+    "CanonicalSamples",
     "FastBatch",
     "FastSample",
     "Format",
     "SampleLayout",
     "decode",
     "decode_batch_fast",
+    "decode_canonical_samples",
     "decode_sample_fast",
     "decode_samples_fast",
     "encode",
+    "encode_param_update",
+    "encode_param_updates",
     "encoding_for",
     "format_of",
 ]
@@ -167,6 +179,8 @@ MAX_STR_BYTES: Final = 4 * limits.MAX_STRING
 """UTF-8 bytes of one msgpack str (MAX_STRING characters of up to 4 bytes)."""
 
 _SEQ_MAX: Final = 2**63 - 1
+_isfinite: Final = math.isfinite
+_INF: Final = math.inf
 _EXACT_INT_FLOAT: Final = 2**53
 _F8: Final = np.dtype("<f8")
 
@@ -395,6 +409,335 @@ def _encode_sample(msg: Sample) -> bytes:
         _U_NIL if u is None else tpl.u + u.astype(_F8, copy=False).tobytes(),
         _PSI_NIL if psi is None else tpl.psi + psi.astype(_F8, copy=False).tobytes(),
     ))
+
+
+# --- ParamUpdate, directly ----------------------------------------------------------------------
+
+_PARAM_FIELDS: Final = ("v", "plant_id", "epoch", "seq", "t", "theta", "theta_std", "x_hat",
+                        "innovation", "nis")
+assert tuple(ParamUpdate.model_fields) == _PARAM_FIELDS, "the direct encoder's field order"
+_PARAM_MAP: Final = bytes((0x80 | len(_PARAM_FIELDS),)) + b"".join(
+    msgpack.packb(x) for x in ("v", 1, "plant_id"))  # the map header, "v": 1, "plant_id"
+_EPOCH_KEY: Final = msgpack.packb("epoch")
+_SEQ_KEY: Final = msgpack.packb("seq")
+_T_KEY: Final = msgpack.packb("t") + b"\xcb"  # "t": float64 follows
+_NIS_KEY: Final = msgpack.packb("nis") + b"\xcb"
+_NIS_FIELD: Final = struct.Struct(f">{len(_NIS_KEY)}sd")
+_VECTOR_FIELDS: Final = ("theta", "theta_std", "x_hat", "innovation")
+#: Per vector field, its key + the ext header of a (k,) array, by shape (k ≤ MAX_DIM).
+_VECTOR_HEADS: Final[dict[str, dict[tuple[int, ...], bytes]]] = {
+    name: {} for name in _VECTOR_FIELDS}
+_THETA_HEADS, _THETA_STD_HEADS, _X_HAT_HEADS, _INNOVATION_HEADS = _VECTOR_HEADS.values()
+#: Validated plant ids → the payload's bytes up to epoch's value (bounded).
+_PARAM_HEADS: dict[str, bytes] = {}
+_PARAM_HEADS_SIZE: Final = 1 << 16
+_FIXINTS: Final = tuple(bytes((i,)) for i in range(0x80))
+#: seq's key, head byte and value, and then t's key and value, in one pack; by seq's form.
+_SEQ_T_FORMS: Final = tuple(
+    (struct.Struct(f">{len(_SEQ_KEY) + (code > 0)}s{c}{len(_T_KEY)}sd"),
+     _SEQ_KEY + (bytes((code,)) if code else b""))
+    for code, c in ((0, "B"), (0xCC, "B"), (0xCD, "H"), (0xCE, "I"), (0xCF, "Q")))
+_U8, _U16, _U32, _U64 = (struct.Struct(f">B{c}") for c in "BHIQ")
+
+
+def _vector_head(name: str, shape: tuple[int, ...]) -> bytes | None:
+    """Key and ext header of a vector field of `shape`; None if it is not one the general
+    encoder writes (1-D, at most MAX_DIM long)."""
+    if len(shape) != 1 or shape[0] > MAX_DIM:
+        return None
+    head = _VECTOR_HEADS[name].get(shape)
+    if head is None:
+        head = _VECTOR_HEADS[name][shape] = msgpack.packb(name) + _ext_header(shape)
+    return head
+
+
+def _param_head(plant_id: object) -> bytes | None:
+    """The bytes of a ParamUpdate before epoch's value; None unless `plant_id` is a str the
+    model accepts (exactly its pattern and length)."""
+    if type(plant_id) is not str:
+        return None
+    head = _PARAM_HEADS.get(plant_id)
+    if head is None:
+        if len(plant_id) > limits.MAX_PLANT_ID_LENGTH or not PLANT_ID_PATTERN.fullmatch(
+                plant_id):
+            return None
+        if len(_PARAM_HEADS) >= _PARAM_HEADS_SIZE:
+            _PARAM_HEADS.clear()
+        head = _PARAM_HEADS[plant_id] = _PARAM_MAP + msgpack.packb(plant_id) + _EPOCH_KEY
+    return head
+
+
+def _uint(value: object) -> bytes | None:
+    """A Seq field (an int, not a bool, 0 … 2^63-1) in msgpack's shortest form, else None."""
+    if type(value) is not int or value < 0:
+        return None
+    if value < 0x80:
+        return _FIXINTS[value]
+    if value < 0x100:
+        return _U8.pack(0xCC, value)
+    if value < 0x10000:
+        return _U16.pack(0xCD, value)
+    if value < 0x1_0000_0000:
+        return _U32.pack(0xCE, value)
+    return _U64.pack(0xCF, value) if value <= _SEQ_MAX else None
+
+
+def _finite(data: bytes) -> bool:
+    """Whether the float64s of `data` are all finite, from a quick look at their high bytes
+    (inf and NaN have an all-ones exponent, so a last byte 0x7f or 0xff) and, only if that
+    cannot tell, an exact check."""
+    top = data[7::8]
+    return not (0x7F in top or 0xFF in top) or _all_finite(data)
+
+
+def encode_param_update(
+    plant_id: str, epoch: int, seq: int, t: float, theta: FloatArray, theta_std: FloatArray,
+    x_hat: FloatArray, innovation: FloatArray, nis: float,
+) -> bytes:
+    """``encode(ParamUpdate(plant_id=…, …))`` without building the model: the same bytes.
+
+    Why: the service publishes a ParamUpdate per plant every few samples, up to ~10⁴ a
+    second; validating a model and running the general encoder's hooks costs ~20 µs each.
+    Arguments of the types the service holds (a str, ints, floats, 1-D float64 arrays) are
+    checked here exactly as the model checks them and written directly; anything else
+    (numpy scalars, lists, other dtypes, and every invalid value) goes through the model,
+    which gives the same bytes or refuses with the SchemaError ``decode`` would raise for that
+    field (``argument`` = the field name).
+    """
+    # Inlined on purpose (a call per field would cost a third of the time); the order of
+    # the checks does not matter, any doubt takes the model path.
+    head = _PARAM_HEADS.get(plant_id) if type(plant_id) is str else None
+    if head is None:
+        head = _param_head(plant_id)
+    epoch_bytes = _FIXINTS[epoch] if type(epoch) is int and 0 <= epoch < 0x80 else _uint(epoch)
+    if (head is not None and epoch_bytes is not None and type(seq) is int and 0 <= seq <= _SEQ_MAX
+            and type(t) is float and _isfinite(t) and type(nis) is float and 0.0 <= nis < _INF
+            and type(theta) is np.ndarray and type(theta_std) is np.ndarray
+            and type(x_hat) is np.ndarray and type(innovation) is np.ndarray
+            and theta.dtype is _F8 and theta_std.dtype is _F8 and x_hat.dtype is _F8
+            and innovation.dtype is _F8):
+        theta_head = _THETA_HEADS.get(theta.shape) or _vector_head(
+            "theta", theta.shape)
+        theta_std_head = _THETA_STD_HEADS.get(theta_std.shape) or _vector_head(
+            "theta_std", theta_std.shape)
+        x_hat_head = _X_HAT_HEADS.get(x_hat.shape) or _vector_head(
+            "x_hat", x_hat.shape)
+        innovation_head = _INNOVATION_HEADS.get(innovation.shape) or _vector_head(
+            "innovation", innovation.shape)
+        if (theta_head is not None and theta_std_head is not None and x_hat_head is not None
+                and innovation_head is not None):
+            theta_data = theta.tobytes()
+            theta_std_data = theta_std.tobytes()
+            x_hat_data = x_hat.tobytes()
+            innovation_data = innovation.tobytes()
+            # Whole float64s each, so one stride over the four at once sees every last byte.
+            if _finite(b"".join((theta_data, theta_std_data, x_hat_data, innovation_data))):
+                seq_t, seq_key = _SEQ_T_FORMS[
+                    0 if seq < 0x80 else 1 if seq < 0x100 else 2 if seq < 0x10000 else 3
+                    if seq < 0x1_0000_0000 else 4]
+                return b"".join((
+                    head, epoch_bytes, seq_t.pack(seq_key, seq, _T_KEY, t),
+                    theta_head, theta_data, theta_std_head, theta_std_data, x_hat_head,
+                    x_hat_data, innovation_head, innovation_data,
+                    _NIS_FIELD.pack(_NIS_KEY, nis)))
+    return _model_param_update(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation,
+                               nis)
+
+
+def _model_param_update(plant_id: object, epoch: object, seq: object, t: object, theta: object,
+                        theta_std: object, x_hat: object, innovation: object,
+                        nis: object) -> bytes:
+    """The model path of `encode_param_update`: its verdict, its bytes, a SchemaError."""
+    try:
+        msg = ParamUpdate(plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta,
+                          theta_std=theta_std, x_hat=x_hat, innovation=innovation, nis=nis)
+    except ValidationError as exc:
+        raise _schema_error(exc) from None
+    return encode(msg)
+
+
+#: Exclusive upper bounds of msgpack's uint forms (fixint, uint 8, 16, 32; else uint 64).
+_UINT_LIMITS: Final = np.array([0x80, 0x100, 0x10000, 0x1_0000_0000], dtype=np.uint64)
+_UINT_WIDTHS: Final = (0, 1, 2, 4, 8)
+
+
+def encode_param_updates(
+    plant_ids: Sequence[str], epoch: npt.ArrayLike, seq: npt.ArrayLike, t: npt.ArrayLike,
+    theta: FloatArray, theta_std: FloatArray, x_hat: FloatArray, innovation: FloatArray,
+    nis: npt.ArrayLike,
+) -> list[bytes]:
+    """N ParamUpdates at once: row i is ``encode_param_update(plant_ids[i], epoch[i], …,
+    nis[i])``, byte for byte.
+
+    Why: a publishing round of the service covers many plants of one (n, p) group whose state
+    sits in (N, ·) arrays; building the N payloads as rows of one byte matrix costs a fraction
+    of N calls. Columns: ``epoch``, ``seq`` (N,) ints (numpy int arrays or lists of int),
+    ``t``, ``nis`` (N,) float64 (arrays or lists of float), ``theta``, ``theta_std``
+    (N, p) and ``x_hat``, ``innovation`` (N, n) float64 arrays. Any other form, and any
+    invalid value, takes the per-row path (which raises the first invalid row's SchemaError).
+    A column whose length is not N is refused (SchemaError naming it).
+    """
+    count = len(plant_ids)
+    columns = {"epoch": epoch, "seq": seq, "t": t, "theta": theta, "theta_std": theta_std,
+               "x_hat": x_hat, "innovation": innovation, "nis": nis}
+    for name, column in columns.items():
+        try:
+            rows = len(column)  # type: ignore[arg-type]
+        except TypeError:
+            rows = -1
+        if rows != count:
+            raise SchemaError(name, f"{count} rows (one per plant id)",
+                              "no rows" if rows < 0 else f"{rows} rows")
+    if count == 0:
+        return []
+    fast = _param_columns(plant_ids, count, columns)
+    if fast is None:
+        cols = cast("dict[str, Any]", columns)
+        return [encode_param_update(plant_ids[i], *(cols[name][i] for name in _PARAM_FIELDS[2:]))
+                for i in range(count)]
+    return _param_rows(count, *fast)
+
+
+def _uint_column(values: object, count: int) -> npt.NDArray[np.uint64] | None:
+    """An (N,) column of Seq values as uint64, if every one is valid; else None."""
+    if type(values) is np.ndarray:
+        if values.shape != (count,) or values.dtype.kind not in "iu":
+            return None
+        array: npt.NDArray[Any] = values
+    elif type(values) in (list, tuple) and set(map(type, cast("list[Any]", values))) <= {int}:
+        try:
+            array = np.array(values, dtype=np.int64)
+        except OverflowError:
+            return None
+    else:
+        return None
+    if array.min() < 0 or array.max() > _SEQ_MAX:
+        return None
+    return array.astype(np.uint64)
+
+
+def _float_column(values: object, shape: tuple[int, ...]) -> FloatArray | None:
+    """A float64 column of exactly `shape` (a list of floats for an (N,) one), if finite."""
+    if type(values) is np.ndarray:
+        if values.dtype is not _F8 or values.shape[:1] != shape[:1] or values.ndim != len(
+                shape) or (len(shape) == 2 and values.shape[1] > MAX_DIM):
+            return None
+        array: FloatArray = values
+    elif len(shape) == 1 and type(values) in (list, tuple) and set(
+            map(type, cast("list[Any]", values))) <= {float}:
+        array = np.array(values, dtype=np.float64)
+    else:
+        return None
+    return array if np.isfinite(array).all() else None
+
+
+def _param_columns(plant_ids: Sequence[str], count: int, columns: dict[str, Any]
+                   ) -> tuple[list[bytes], npt.NDArray[np.uint64], npt.NDArray[np.uint64],
+                              FloatArray, list[FloatArray], FloatArray] | None:
+    """The validated columns of `encode_param_updates`, or None to take the per-row path."""
+    if not set(map(type, plant_ids)) <= {str}:
+        return None
+    heads = list(map(_PARAM_HEADS.get, plant_ids))
+    if None in heads:  # not seen yet (or invalid: then the per-row path reports it)
+        heads = [head or _param_head(x) for head, x in zip(heads, plant_ids, strict=True)]
+        if None in heads:
+            return None
+    epoch = _uint_column(columns["epoch"], count)
+    seq = _uint_column(columns["seq"], count)
+    t = _float_column(columns["t"], (count,))
+    nis = _float_column(columns["nis"], (count,))
+    vectors = [_float_column(columns[name], (count, 0)) for name in _VECTOR_FIELDS]
+    if epoch is None or seq is None or t is None or nis is None or not (nis >= 0.0).all():
+        return None
+    checked = [v for v in vectors if v is not None]
+    if len(checked) != len(vectors):
+        return None
+    return cast("list[bytes]", heads), epoch, seq, t, checked, nis
+
+
+_SMALL_GROUP: Final = 16
+
+
+def _rows_of(matrix: npt.NDArray[np.uint8]) -> list[bytes]:
+    """The rows of a C-contiguous byte matrix as bytes objects (one void item per row:
+    ~20 ns a row where slicing one bytes object costs ~90)."""
+    return cast("list[bytes]", matrix.view(np.dtype((np.void, matrix.shape[1]))).ravel().tolist())
+
+
+def _param_rows(count: int, heads: list[bytes], epoch: npt.NDArray[np.uint64],
+                seq: npt.NDArray[np.uint64], t: FloatArray, vectors: list[FloatArray],
+                nis: FloatArray) -> list[bytes]:
+    """Rows of validated columns as payloads.
+
+    What follows seq has one length and the same fixed bytes in every row: one (N, ·) byte
+    matrix, filled column block by column block. What precedes it (the plant id, epoch, seq)
+    varies in length; rows that share it (usually all) are completed in one matrix too, the
+    few others one by one."""
+    blocks = [(_T_KEY, t.astype(">f8").view(np.uint8).reshape(count, 8))]
+    for name, vector in zip(_VECTOR_FIELDS, vectors, strict=True):
+        head = _vector_head(name, vector.shape[1:])
+        assert head is not None  # _float_column checked the width
+        blocks.append((head, np.ascontiguousarray(vector).view(np.uint8).reshape(count, -1)))
+    blocks.append((_NIS_KEY, nis.astype(">f8").view(np.uint8).reshape(count, 8)))
+    tail = np.empty((count, sum(len(key) + part.shape[1] for key, part in blocks)), np.uint8)
+    at = 0
+    for key, part in blocks:
+        tail[:, at : at + len(key)] = np.frombuffer(key, np.uint8)
+        at += len(key)
+        tail[:, at : at + part.shape[1]] = part
+        at += part.shape[1]
+
+    sizes = list(map(len, heads))
+    epoch_form = np.searchsorted(_UINT_LIMITS, epoch, side="right")
+    seq_form = np.searchsorted(_UINT_LIMITS, seq, side="right")
+    if (sizes.count(sizes[0]) == count and epoch_form.min() == epoch_form.max()
+            and seq_form.min() == seq_form.max()):  # the usual case
+        return _rows_of(_param_matrix(heads, sizes[0], int(epoch_form[0]), epoch,
+                                      int(seq_form[0]), seq, tail))
+    head_sizes = np.array(sizes, dtype=np.int64)
+    keys = (head_sizes * 5 + epoch_form) * 5 + seq_form
+    out: list[bytes] = [b""] * count
+    few: list[IntArray] = []
+    for key in np.unique(keys).tolist():
+        rows = np.flatnonzero(keys == key)
+        if rows.shape[0] < _SMALL_GROUP:
+            few.append(rows)
+            continue
+        first = int(rows[0])
+        matrix = _param_matrix([heads[i] for i in rows.tolist()], sizes[first],
+                               int(epoch_form[first]), epoch[rows], int(seq_form[first]),
+                               seq[rows], tail[rows])
+        for i, payload in zip(rows.tolist(), _rows_of(matrix), strict=True):
+            out[i] = payload
+    if few:
+        rows = np.concatenate(few)
+        for i, e, s, rest in zip(rows.tolist(), epoch[rows].tolist(), seq[rows].tolist(),
+                                 _rows_of(tail[rows]), strict=True):
+            out[i] = b"".join((heads[i], _uint(e) or b"", _SEQ_KEY, _uint(s) or b"", rest))
+    return out
+
+
+def _param_matrix(heads: list[bytes], size: int, epoch_form: int, epoch: npt.NDArray[np.uint64],
+                  seq_form: int, seq: npt.NDArray[np.uint64], tail: npt.NDArray[np.uint8]
+                  ) -> npt.NDArray[np.uint8]:
+    """Whole payloads of rows that share the head length and the forms of epoch and seq."""
+    widths = (_UINT_WIDTHS[epoch_form], _UINT_WIDTHS[seq_form])
+    matrix = np.empty((tail.shape[0], size + sum(widths) + 2 + len(_SEQ_KEY) + tail.shape[1]),
+                      np.uint8)
+    matrix[:, :size] = np.frombuffer(b"".join(heads), np.uint8).reshape(-1, size)
+    at = size
+    for width, values, key in ((widths[0], epoch, _SEQ_KEY), (widths[1], seq, b"")):
+        if width:
+            matrix[:, at] = 0xCB + width.bit_length()  # 0xcc … 0xcf
+            matrix[:, at + 1 : at + 1 + width] = values.astype(f">u{width}").view(
+                np.uint8).reshape(-1, width)
+        else:
+            matrix[:, at] = values
+        at += 1 + width
+        matrix[:, at : at + len(key)] = np.frombuffer(key, np.uint8)
+        at += len(key)
+    matrix[:, at:] = tail
+    return matrix
 
 
 # --- msgpack parsing ----------------------------------------------------------------------------
@@ -814,21 +1157,89 @@ class FastBatch(NamedTuple):
         return int(self.seq.shape[0])
 
 
+class _Plan(NamedTuple):
+    """Where everything sits in one canonical Sample layout: one (n, m, p), one seq width, u and
+    Ψ present or nil. Built once per layout so that the positional parsers only compare and
+    slice (no offset arithmetic per payload). Offsets are from the start of the payload."""
+
+    head: struct.Struct  # unpacks (seq, t) at once
+    t_at: int  # _CANONICAL_T
+    y_at: int  # y's key + ext header
+    y_tpl: bytes
+    y0: int  # y's values: [y0, y1)
+    y1: int
+    y_shape: tuple[int, ...]
+    u_tpl: bytes  # at y1: u's key + ext header, or _U_NIL
+    u0: int | None  # u's values [u0, u1), None if nil
+    u1: int
+    u_shape: tuple[int, ...]
+    psi_tpl: bytes  # at u1: Ψ's key + ext header, or _PSI_NIL
+    psi0: int | None  # Ψ's values [psi0, length), None if nil
+    length: int
+    psi_shape: tuple[int, ...]
+    width: int  # bytes of seq after its head byte (0: a positive fixint)
+    windows: tuple[tuple[int, np.uint64, np.uint64 | None], ...]  # see _windows
+
+
+class _Plans(dict[int, _Plan]):
+    """The canonical layouts of one (n, m, p, library, inputs_required), by
+    ``length << 4 | seq width``. Equal and hashed by that key (which determines the contents),
+    so that a SampleLayout holding it stays hashable: the service keys dicts by layout."""
+
+    __slots__ = ("by_length", "key")
+
+    def __init__(self, key: tuple[int, int, int, bool, bool], plans: list[_Plan]) -> None:
+        super().__init__((plan.length << 4 | plan.width, plan) for plan in plans)
+        assert len(self) == len(plans), "a length and a seq width determine the layout"
+        self.key = key
+        self.by_length: dict[int, list[_Plan]] = {}
+        for plan in plans:
+            self.by_length.setdefault(plan.length, []).append(plan)
+
+    def __hash__(self) -> int:  # type: ignore[override]  # dict says unhashable; this is not
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Plans) and self.key == other.key
+
+    def __ne__(self, other: object) -> bool:
+        return not self == other
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled (and copied) as its key: a SampleLayout pickles as before, and the plans
+        (whose struct.Structs do not pickle) are rebuilt, or found in the cache."""
+        return _plans_of, (self.key,)
+
+
+def _plans_of(key: tuple[int, int, int, bool, bool]) -> _Plans:
+    return _canonical(*key).plans
+
+
 class _Canonical(NamedTuple):
-    """The exact bytes our own encoder writes around a Sample's arrays, for one (n, m, p)."""
+    """The exact bytes our own encoder writes around a Sample's arrays, for one (n, m, p), and
+    where each part sits in every payload a plant with these flags may send (`plans`)."""
 
     y: bytes
     u: bytes
     psi: bytes
+    plans: _Plans
 
 
-_CANONICAL: dict[tuple[int, int, int], _Canonical] = {}
+_CANONICAL: dict[tuple[int, int, int, bool, bool], _Canonical] = {}
 _CANONICAL_PREFIX: Final = b"\x86\xa1v\x01\xa3seq"  # a 6-entry map, "v": 1, "seq"
 _CANONICAL_T: Final = b"\xa1t\xcb"  # "t": float64
 _U_NIL: Final = b"\xa1u\xc0"
 _PSI_NIL: Final = b"\xa3psi\xc0"
 _BE_DOUBLE: Final = struct.Struct(">d")
 _UINT_SIZES: Final = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
+_NO_WIDTH: Final = 15
+#: seq's head byte (the payload's 9th) → bytes that follow it; _NO_WIDTH if not a msgpack uint.
+_SEQ_WIDTHS: Final = bytes(0 if b < 0x80 else _UINT_SIZES.get(b, _NO_WIDTH) for b in range(256))
+_SEQ_WIDTH_TABLE: Final = np.frombuffer(_SEQ_WIDTHS, np.uint8)
+#: (seq, t) of a canonical payload in one unpack, by seq width.
+_HEADS: Final = {0: struct.Struct(">8xB3xd"), 1: struct.Struct(">9xB3xd"),
+                 2: struct.Struct(">9xH3xd"), 4: struct.Struct(">9xI3xd"),
+                 8: struct.Struct(">9xQ3xd")}
 
 
 def _ext_header(shape: tuple[int, ...]) -> bytes:
@@ -837,17 +1248,66 @@ def _ext_header(shape: tuple[int, ...]) -> bytes:
     return packed[: len(packed) - 8 * count]
 
 
-def _canonical(n: int, m: int, p: int) -> _Canonical:
-    key = (n, m, p)
+def _plan(tpl: tuple[bytes, bytes, bytes], n: int, m: int, p: int, width: int, with_u: bool,
+          with_psi: bool) -> _Plan:
+    t_at = 9 + width
+    y_at = t_at + 11
+    y0 = y_at + len(tpl[0])
+    y1 = y0 + 8 * n
+    u_tpl = tpl[1] if with_u else _U_NIL
+    u0 = y1 + len(u_tpl) if with_u else None
+    u1 = y1 + len(u_tpl) + (8 * m if with_u else 0)
+    psi_tpl = tpl[2] if with_psi else _PSI_NIL
+    psi0 = u1 + len(psi_tpl) if with_psi else None
+    length = u1 + len(psi_tpl) + (8 * n * p if with_psi else 0)
+    fixed = [(0, _CANONICAL_PREFIX), (t_at, _CANONICAL_T), (y_at, tpl[0]), (y1, u_tpl),
+             (u1, psi_tpl)]
+    if width:
+        fixed.append((8, bytes((0xCB + width.bit_length(),))))
+    return _Plan(_HEADS[width], t_at, y_at, tpl[0], y0, y1, (n,), u_tpl, u0, u1, (m,), psi_tpl,
+                 psi0, length, (n, p), width, _windows(fixed, length))
+
+
+def _windows(fixed: list[tuple[int, bytes]], length: int
+             ) -> tuple[tuple[int, np.uint64, np.uint64 | None], ...]:
+    """The fixed bytes of a layout as 8-byte windows ``(offset, bytes, mask or None)``.
+
+    Why: the vectorised decoder reads a window of every row at once as one (unaligned) uint64
+    and compares it, with no per-byte gather and no reduction along the row; about seven
+    windows cover a Sample's ~40 fixed bytes. Bytes of a window that are not fixed (seq, t)
+    are masked out."""
+    is_fixed = bytearray(length)
+    value = bytearray(length)
+    for at, part in fixed:
+        is_fixed[at : at + len(part)] = b"\x01" * len(part)
+        value[at : at + len(part)] = part
+    windows = []
+    todo = bytearray(is_fixed)
+    while 1 in todo:
+        at = min(todo.index(1), length - 8)
+        mask = bytes(0xFF if is_fixed[at + i] else 0 for i in range(8))
+        want = bytes(v & k for v, k in zip(value[at : at + 8], mask, strict=True))
+        as_word = np.frombuffer(want + mask, np.uint64)
+        windows.append((at, as_word[0], None if mask == b"\xff" * 8 else as_word[1]))
+        todo[at : at + 8] = bytes(8)
+    return tuple(windows)
+
+
+def _canonical(n: int, m: int, p: int, library: bool = False, inputs_required: bool = False
+               ) -> _Canonical:
+    """The templates of (n, m, p) and the canonical layouts a plant with these flags accepts
+    (u nil only if its inputs are not required, Ψ nil only with a library)."""
+    key = (n, m, p, library, inputs_required)
     found = _CANONICAL.get(key)
     if found is None:
         if len(_CANONICAL) >= 1024:
             _CANONICAL.clear()
-        found = _CANONICAL[key] = _Canonical(
-            b"\xa1y" + _ext_header((n,)),
-            b"\xa1u" + _ext_header((m,)),
-            b"\xa3psi" + _ext_header((n, p)),
-        )
+        tpl = (b"\xa1y" + _ext_header((n,)), b"\xa1u" + _ext_header((m,)),
+               b"\xa3psi" + _ext_header((n, p)))
+        plans = [_plan(tpl, n, m, p, width, with_u, with_psi)
+                 for width in _HEADS for with_u in (False, True) for with_psi in (False, True)
+                 if (with_u or not inputs_required) and (with_psi or library)]
+        found = _CANONICAL[key] = _Canonical(*tpl, _Plans(key, plans))
     return found
 
 
@@ -870,8 +1330,9 @@ class SampleLayout(NamedTuple):
         if not isinstance(spec, PlantSpec):
             raise SchemaError("spec", "a PlantSpec", type(spec).__name__)
         library = spec.library is not None
-        return cls(spec.n, spec.m, spec.p, library, library and spec.m > 0, spec,
-                   _canonical(spec.n, spec.m, spec.p))
+        inputs_required = library and spec.m > 0
+        return cls(spec.n, spec.m, spec.p, library, inputs_required, spec,
+                   _canonical(spec.n, spec.m, spec.p, library, inputs_required))
 
 
 _LAYOUTS: dict[int, SampleLayout] = {}
@@ -1042,88 +1503,228 @@ def _fast_sample(obj: Any, payload: bytes, fmt: Format, layout: SampleLayout) ->
     return _new_tuple(FastSample, (seq, t, y, u, psi))
 
 
-def _canonical_array(payload: bytes, pos: int, shape: tuple[int, ...], count: int
-                     ) -> FloatArray | None:
-    """A read-only, aligned float64 array of the payload's values, or None if one is not
-    finite."""
-    data = payload[pos : pos + 8 * count]  # a fresh, aligned bytes object the array keeps
-    if len(data) != 8 * count:
-        return None  # truncated
-    if _ALIGNED_SLICES:
-        array: FloatArray = np.ndarray(shape, _F8, data)  # read-only: bytes are immutable
-    else:
-        array = np.frombuffer(data, _F8).reshape(shape).copy()
-        array.setflags(write=False)
-    top = data[7::8]  # sign + high exponent bits of every float64: 0x7f / 0xff if inf or NaN
-    if (0x7F in top or 0xFF in top) and not np.isfinite(array).all():
-        return None  # an exponent of all ones somewhere (only then look closer)
+def _aligned_copy(shape: tuple[int, ...], dtype: np.dtype[np.float64], data: bytes) -> FloatArray:
+    """A read-only, aligned copy of `data`'s float64s (for a Python whose bytes may be
+    unaligned; CPython's are not, and there `np.ndarray` wraps the bytes directly)."""
+    array = np.frombuffer(data, dtype).reshape(shape).copy()
+    array.setflags(write=False)
     return array
+
+
+#: `(shape, dtype, data)` → a read-only, aligned float64 array that keeps `data` (a fresh bytes
+#: slice): bytes are immutable, so wrapping them is as safe as a copy and cheaper.
+_wrap: Final = cast("Callable[[tuple[int, ...], np.dtype[np.float64], bytes], FloatArray]",
+                    np.ndarray if _ALIGNED_SLICES else _aligned_copy)
+
+
+def _all_finite(data: bytes) -> bool:
+    """Whether every float64 in `data` is finite; called only when a quick look at the high
+    bytes could not tell (see `_canonical_sample`)."""
+    return bool(np.isfinite(np.frombuffer(data, _F8)).all())
 
 
 def _canonical_sample(payload: bytes, layout: SampleLayout) -> FastSample | None:
     """The Sample exactly as `encode` writes it (keys in field order, seq as a msgpack uint,
     t as float64, arrays as ext 1), parsed by position without unpacking; None for any other
     payload (which then takes the general fast path). Accepts a subset of what that path does.
+
+    The length and seq's head byte select one precomputed `_Plan` (it says where every part
+    sits); the payload must then hold exactly its fixed bytes, finite values and a seq ≤ 2^63-1.
     """
-    if not payload.startswith(_CANONICAL_PREFIX):
+    try:
+        plan = layout.canonical.plans.get(len(payload) << 4 | _SEQ_WIDTHS[payload[8]])
+    except IndexError:
+        return None  # shorter than any Sample
+    if plan is None or not payload.startswith(_CANONICAL_PREFIX):
         return None
-    pos = len(_CANONICAL_PREFIX)
-    head = payload[pos] if len(payload) > pos else -1
-    if 0 <= head < 0x80:
-        seq = head
-        pos += 1
-    else:
-        size = _UINT_SIZES.get(head, 0)
-        if not size:
-            return None
-        seq = int.from_bytes(payload[pos + 1 : pos + 1 + size], "big")
-        pos += 1 + size
-        if seq > _SEQ_MAX:
-            return None
-    if not payload.startswith(_CANONICAL_T, pos) or len(payload) < pos + 11:
+    (head, t_at, y_at, y_tpl, y0, y1, y_shape, u_tpl, u0, u1, u_shape, psi_tpl, psi0, end,
+     psi_shape, _, _) = plan
+    seq, t = head.unpack_from(payload)
+    if not (seq <= _SEQ_MAX and _isfinite(t) and payload.startswith(_CANONICAL_T, t_at)
+            and payload.startswith(y_tpl, y_at) and payload.startswith(u_tpl, y1)
+            and payload.startswith(psi_tpl, u1)):
         return None
-    (t,) = _BE_DOUBLE.unpack_from(payload, pos + 3)
-    if not math.isfinite(t):
+    # Finite values: a float64 is inf or NaN only if its exponent is all ones, so only if its
+    # last (little-endian) byte is 0x7f or 0xff; only then is the exact check needed.
+    data = payload[y0:y1]  # a fresh, aligned bytes object the array keeps
+    top = data[7::8]
+    if (0x7F in top or 0xFF in top) and not _all_finite(data):
         return None
-    pos += 11
-    tpl = layout.canonical
-    n, m, p = layout.n, layout.m, layout.p
-    if not payload.startswith(tpl.y, pos):
-        return None
-    pos += len(tpl.y)
-    y = _canonical_array(payload, pos, (n,), n)
-    if y is None:
-        return None
-    pos += 8 * n
+    y = _wrap(y_shape, _F8, data)
     u: FloatArray | None = None
-    if payload.startswith(_U_NIL, pos):
-        if layout.inputs_required:
+    if u0 is not None:
+        data = payload[u0:u1]
+        top = data[7::8]
+        if (0x7F in top or 0xFF in top) and not _all_finite(data):
             return None
-        pos += len(_U_NIL)
-    elif payload.startswith(tpl.u, pos):
-        pos += len(tpl.u)
-        u = _canonical_array(payload, pos, (m,), m)
-        if u is None:
-            return None
-        pos += 8 * m
-    else:
-        return None
+        u = _wrap(u_shape, _F8, data)
     psi: FloatArray | None = None
-    if payload.startswith(_PSI_NIL, pos):
-        if not layout.library:
+    if psi0 is not None:
+        data = payload[psi0:end]
+        top = data[7::8]
+        if (0x7F in top or 0xFF in top) and not _all_finite(data):
             return None
-        pos += len(_PSI_NIL)
-    elif payload.startswith(tpl.psi, pos):
-        pos += len(tpl.psi)
-        psi = _canonical_array(payload, pos, (n, p), n * p)
-        if psi is None:
-            return None
-        pos += 8 * n * p
-    else:
-        return None
-    if pos != len(payload):
-        return None
+        psi = _wrap(psi_shape, _F8, data)
     return _new_tuple(FastSample, (seq, t, y, u, psi))
+
+
+BoolArray = npt.NDArray[np.bool_]
+
+
+class CanonicalSamples(NamedTuple):
+    """N single-Sample payloads of one plant layout, decoded column by column
+    (:func:`decode_canonical_samples`).
+
+    ``ok`` (N,): the rows decoded here. In an ok row every other column holds exactly what
+    ``decode_sample_fast`` returns for that payload; the other rows hold anything. ``seq``
+    (N,) int64, ``t`` (N,), ``y`` (N, n), ``u`` (N, m) or None (None exactly when no ok row
+    carries u), ``psi`` (N, n, p) or None (likewise); ``has_u`` / ``has_psi`` (N,): the ok
+    rows that carry u / Ψ (in the default uniform mode, all ok rows or none). Fresh,
+    C-contiguous, aligned, writeable arrays the caller owns.
+    """
+
+    ok: BoolArray
+    seq: IntArray
+    t: FloatArray
+    y: FloatArray
+    u: FloatArray | None
+    psi: FloatArray | None
+    has_u: BoolArray
+    has_psi: BoolArray
+
+
+_BE_F8: Final = np.dtype(">f8")
+_BE_UINTS: Final[dict[int, np.dtype[np.unsignedinteger[Any]]]] = {
+    1: np.dtype(">u1"), 2: np.dtype(">u2"), 4: np.dtype(">u4"), 8: np.dtype(">u8")}
+
+
+def _payload_lengths(payloads: Sequence[bytes]) -> list[int]:
+    """Each payload's length; -1 for anything that is not exactly bytes (``decode_sample_fast``
+    refuses a bytes subclass, and a bytearray is never canonical there), so that such rows are
+    never decoded here and the caller's fallback reports them."""
+    if set(map(type, payloads)) <= {bytes}:
+        return list(map(len, payloads))
+    return [len(x) if type(x) is bytes else -1 for x in payloads]
+
+
+def _pick(items: Sequence[bytes], rows: IntArray) -> Sequence[bytes]:
+    """``[items[i] for i in rows]``, at C speed (itemgetter; one row is no tuple there)."""
+    if rows.shape[0] == 1:
+        return [items[int(rows[0])]]
+    return cast("tuple[bytes, ...]", operator.itemgetter(*rows.tolist())(items))
+
+
+def decode_canonical_samples(
+    payloads: Sequence[bytes], layout: SampleLayout | PlantSpec, *, mixed: bool = False
+) -> CanonicalSamples:
+    """Many single-Sample msgpack payloads for plants of one layout, decoded at once.
+
+    Why: the service receives up to ~10⁵ Samples a second, each its own message; even the
+    positional parser costs ~2 µs in Python per message, while these payloads, when our own
+    encoder (or a device copying its layout) wrote them, differ only in their values. So the
+    payloads are grouped by length and seq width, joined, and read as a (K, length) byte
+    matrix: the fixed bytes are compared, seq / t / y / u / Ψ read at their fixed offsets and
+    checked finite, all vectorised. The verdict depends only on the layout's n, m, p and
+    library / inputs_required flags (not on the rest of its spec).
+
+    A row is ok exactly when `_canonical_sample` (the positional parser ``decode_sample_fast``
+    tries first) accepts it; then ``decode_sample_fast(payload, "application/msgpack",
+    layout)`` returns bit-identical values. Every other row (valid in another form, or
+    invalid, or not a bytes object) is left to the caller: ``decode_samples_fast`` per
+    message gives its verdict and error. Nothing here raises for a payload.
+
+    Payloads with and without u or Ψ may be mixed. By default the result is *uniform*: rows
+    of the less common kind (fewer ok rows with u than without, or the reverse; the same for
+    Ψ; on a tie, those with) are not ok, so ``u`` / ``psi`` is None or an array valid in
+    every ok row. With ``mixed=True`` every canonical row is ok and ``has_u`` / ``has_psi``
+    say which carry what (the others hold zeros in ``u`` / ``psi``).
+    """
+    layout = _layout(layout)
+    count = len(payloads)
+    n, m, p = layout.n, layout.m, layout.p
+    ok = np.zeros(count, dtype=np.bool_)
+    seq = np.zeros(count, dtype=np.int64)
+    t = np.zeros(count, dtype=np.float64)
+    y = np.zeros((count, n), dtype=np.float64)
+    u = np.zeros((count, m), dtype=np.float64)
+    psi = np.zeros((count, n, p), dtype=np.float64)
+    has_u = np.zeros(count, dtype=np.bool_)
+    has_psi = np.zeros(count, dtype=np.bool_)
+    by_length = layout.canonical.plans.by_length
+    if count:
+        lengths = _payload_lengths(payloads)
+        first = lengths[0]
+        if first in by_length and lengths.count(first) == count:
+            groups: list[tuple[int, IntArray | None]] = [(first, None)]  # the usual case
+        else:
+            sizes = np.array(lengths, dtype=np.int64)
+            groups = [(size, np.flatnonzero(sizes == size))
+                      for size in set(lengths) if size in by_length]
+        for size, rows in groups:
+            chosen = payloads if rows is None else _pick(payloads, rows)
+            matrix = np.frombuffer(b"".join(chosen), np.uint8).reshape(-1, size)
+            widths = _SEQ_WIDTH_TABLE[matrix[:, 8]]
+            for plan in by_length[size]:
+                where = widths == plan.width
+                if where.all():
+                    block, target = matrix, (slice(None) if rows is None else rows)
+                elif where.any():
+                    block = matrix[where]
+                    target = np.flatnonzero(where) if rows is None else rows[where]
+                else:
+                    continue
+                good = _decode_block(block, plan, target, seq, t, y, u, psi)
+                ok[target] = good
+                if plan.u0 is not None:
+                    has_u[target] = good
+                if plan.psi0 is not None:
+                    has_psi[target] = good
+        # Finite values, over whole columns: one quick test in the usual case (all finite,
+        # the rows left out included), the per-row one only when something is not.
+        for column in (t, y, u, psi):
+            if not np.isfinite(column).all():
+                ok &= np.isfinite(column.reshape(count, -1)).all(axis=1)
+    if not mixed:
+        for present in (has_u, has_psi):
+            present &= ok
+            with_it = int(np.count_nonzero(present))
+            without = int(np.count_nonzero(ok)) - with_it
+            if with_it and without:  # the fewer rows (on a tie, those with) are not ok
+                ok &= present if with_it > without else ~present
+    has_u &= ok
+    has_psi &= ok
+    return _new_tuple(CanonicalSamples, (
+        ok, seq, t, y, u if has_u.any() else None, psi if has_psi.any() else None,
+        has_u, has_psi))
+
+
+def _decode_block(block: npt.NDArray[np.uint8], plan: _Plan, target: IntArray | slice,
+                  seq: IntArray, t: FloatArray, y: FloatArray, u: FloatArray,
+                  psi: FloatArray) -> BoolArray:
+    """Copy the values of `block`'s rows (payloads of `plan`'s length and seq width) into the
+    rows `target` of the result columns; return which rows hold the plan's fixed bytes and a
+    seq ≤ 2^63-1 (finiteness is the caller's, over whole columns)."""
+    good: BoolArray | None = None
+    for at, want, mask in plan.windows:
+        word = block[:, at : at + 8].view(np.uint64)[:, 0]
+        same = word == want if mask is None else (word & mask) == want
+        good = same if good is None else good & same
+    assert good is not None  # every layout has fixed bytes
+    width = plan.width
+    if width:
+        values = block[:, 9 : 9 + width].view(_BE_UINTS[width])[:, 0]
+        if width == 8:
+            good &= values <= _SEQ_MAX
+        seq[target] = values
+    else:
+        seq[target] = block[:, 8]
+    t[target] = block[:, plan.t_at + 3 : plan.t_at + 11].view(_BE_F8)[:, 0]
+    y[target] = block[:, plan.y0 : plan.y1].view(_F8)
+    if plan.u0 is not None:
+        u[target] = block[:, plan.u0 : plan.u1].view(_F8)
+    if plan.psi0 is not None:
+        psi[target] = block[:, plan.psi0 : plan.length].view(_F8).reshape(-1, *plan.psi_shape)
+    return good
 
 
 def _fast_seq(seq_list: object) -> IntArray:

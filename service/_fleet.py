@@ -65,6 +65,7 @@ __all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome",
 
 _NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
+_VECTOR_MIN: Final = 8  # fewer single Samples of one layout are decoded one by one
 _ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
 
 
@@ -626,13 +627,12 @@ class Fleet:
     def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes, int]],
                           by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
                           now: float) -> None:
-        decoder = getattr(codec, "decode_canonical_samples", None)
-        if decoder is None or len(items) < 8:
+        if len(items) < _VECTOR_MIN:
             for plant, payload, arrival in items:
                 self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group,
                                  result, now)
             return
-        decoded = decoder([payload for _, payload, _ in items], layout)
+        decoded = codec.decode_canonical_samples([payload for _, payload, _ in items], layout)
         ok = decoded.ok
         rows = self._rows_for(items[0][0], by_group)
         index = np.flatnonzero(ok)
@@ -868,33 +868,16 @@ class Fleet:
         if rows.size == 0:
             return
         group.last_publish[slots[rows]] = now
-        for row in rows.tolist():
-            plant = group.plants[int(slots[row])]
-            values = (plant.plant_id, plant.epoch, int(seq[row]), float(t[row]),
-                      step.theta_hat[row], step.theta_std[row], step.x_hat[row],
-                      step.innovation[row], float(step.nis[row]))
+        plants = [group.plants[slot] for slot in slots[rows].tolist()]
+        ids = [plant.plant_id for plant in plants]
+        epochs = [plant.epoch for plant in plants]
+        payloads = codec.encode_param_updates(
+            ids, epochs, seq[rows], t[rows], step.theta_hat[rows], step.theta_std[rows],
+            step.x_hat[rows], step.innovation[rows], step.nis[rows])
+        for plant, payload in zip(plants, payloads, strict=True):
             if plant.format == "msgpack":
-                out.params.append((plant.plant_id, "msgpack", encode_param_update(*values)))
-            else:
-                out.params.append((plant.plant_id, plant.format, codec.encode(
-                    _param_update(*values), plant.format)))
-
-
-def _param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np.ndarray,
-                  theta_std: np.ndarray, x_hat: np.ndarray, innovation: np.ndarray,
-                  nis: float) -> ParamUpdate:
-    return ParamUpdate(
-        plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta.copy(),
-        theta_std=theta_std.copy(), x_hat=x_hat.copy(), innovation=innovation.copy(), nis=nis,
-    )
-
-
-def encode_param_update(plant_id: str, epoch: int, seq: int, t: float, theta: np.ndarray,
-                        theta_std: np.ndarray, x_hat: np.ndarray, innovation: np.ndarray,
-                        nis: float) -> bytes:
-    """A ParamUpdate's msgpack bytes (the codec's direct encoder when it has one)."""
-    direct = getattr(codec, "encode_param_update", None)
-    if direct is not None:
-        return bytes(direct(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation, nis))
-    return codec.encode(_param_update(plant_id, epoch, seq, t, theta, theta_std, x_hat,
-                                      innovation, nis))
+                out.params.append((plant.plant_id, "msgpack", payload))
+            else:  # rare: a JSON device's update is re-encoded through the model
+                update = codec.decode(payload, codec.MSGPACK_ENCODING, ParamUpdate)
+                out.params.append((plant.plant_id, plant.format,
+                                   codec.encode(update, plant.format)))
