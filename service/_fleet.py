@@ -32,9 +32,9 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Final, cast
 
 import numpy as np
 
@@ -660,19 +660,7 @@ class Fleet:
         counts = np.asarray(rows.counts, dtype=np.int64)
         slots = np.repeat(np.asarray(rows.slots, dtype=np.int64), counts)
         seq = np.concatenate(rows.seq)
-        t = np.concatenate(rows.t)
-        Y = np.concatenate(rows.y).reshape(-1, n)
         total = seq.shape[0]
-        # Ψ: the device's where sent; the library's for plants that have one.
-        Psi = np.empty((total, n, p))
-        psi_known = np.zeros(total, dtype=bool)
-        offset = 0
-        for psi_part, k in zip(rows.psi, self._chunk_sizes(rows), strict=True):
-            if psi_part is not None:
-                Psi[offset : offset + k] = psi_part
-                psi_known[offset : offset + k] = True
-            offset += k
-        U = self._inputs(rows)
 
         # Each plant's rows in arrival order (messages decoded by different paths are
         # collected out of order; the arrival key restores it).
@@ -683,14 +671,12 @@ class Fleet:
         previous = np.empty(total, dtype=np.int64)
         previous[starts] = group.last_seq[slots[starts]]
         previous[~starts] = seq[:-1][~starts[1:]]
-        increasing = bool((seq[~starts] > previous[~starts]).all())
-        if increasing:
+        if bool((seq[~starts] > previous[~starts]).all()):
             # Rows at or below the watermark form a prefix of each plant's run.
             applied = seq > group.last_seq[slots]
-            dup = ~applied
         else:
             applied = self._sequential_mask(slots, seq, group.last_seq)
-            dup = ~applied
+        dup = ~applied
         # Gaps, against the previous applied row of the same plant (or the watermark).
         prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
         jump = np.where(applied & (prev_applied != _NO_SEQ), seq - prev_applied - 1, 0)
@@ -698,6 +684,7 @@ class Fleet:
         if n_dup:
             np.add.at(group.duplicates, slots[dup], 1)
             result.duplicates += n_dup
+            group.dirty[slots[dup]] = True  # the counters changed: the store must learn it
         if jump.any():
             np.add.at(group.gaps, slots, jump)
             result.gaps += int(jump.sum())
@@ -705,29 +692,30 @@ class Fleet:
                 self._reject_gap(group.plants[int(slots[row])], int(seq[row]), int(jump[row]),
                                  now, result.out)
             group.dirty[slots[jump > 0]] = True
-        if n_dup:
-            group.dirty[slots[dup]] = True  # the counters changed: the store must learn it
 
         keep = np.flatnonzero(applied)
         if keep.size == 0:
             return
-        src = order[keep]  # rows in the concatenated (unsorted) arrays
-        slots, seq = slots[keep], seq[keep]
-        t, Y, U = t[src], Y[src], (None if U is None else U[src])
-        Psi, psi_known = Psi[src], psi_known[src]
-        self._library_psi(group, slots, Y, U, Psi, psi_known)
-        self._first_measurements(group, slots, Y)
-
         # Rounds: the r-th applied row of each plant is stepped in round r, all rounds in
-        # one bank call.
+        # one bank call. `source` maps each stepped row to its row in the concatenated
+        # columns, so every column is gathered once.
+        slots = slots[keep]
         starts = np.ones(slots.shape[0], dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
-        run_start = np.maximum.accumulate(np.where(starts, np.arange(slots.shape[0]), 0))
-        rank = np.arange(slots.shape[0]) - run_start
+        position = np.arange(slots.shape[0])
+        rank = position - np.maximum.accumulate(np.where(starts, position, 0))
         by_round = np.argsort(rank, kind="stable")
-        slots, seq, t = slots[by_round], seq[by_round], t[by_round]
-        Y, Psi = Y[by_round], Psi[by_round]
+        source = order[keep][by_round]
+        slots, seq = slots[by_round], seq[keep][by_round]
         bounds = np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2))
+        t = np.concatenate(rows.t)[source]
+        Y = np.concatenate(rows.y).reshape(-1, n)[source]
+        U = self._inputs(rows)
+        if U is not None:
+            U = U[source]
+        Psi, psi_known = self._device_psi(rows, total, n, p, source)
+        self._library_psi(group, slots, Y, U, Psi, psi_known)
+        self._first_measurements(group, slots, Y)
         step = group.bank.step_rounds(slots, Y, Psi, bounds)
         for row, error in step.row_errors.items():
             plant = group.plants[int(slots[row])]
@@ -758,9 +746,25 @@ class Fleet:
         result.applied += int(done.shape[0])
 
     @staticmethod
-    def _chunk_sizes(rows: _Rows) -> Iterable[int]:
-        """Rows per appended chunk (a canonical chunk holds many single samples)."""
-        return [int(part.shape[0]) for part in rows.seq]
+    def _device_psi(rows: _Rows, total: int, n: int, p: int, source: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ψ of the rows `source` where the device sent it, and which rows those are (the
+        others are filled from the plant's library)."""
+        if all(part is not None for part in rows.psi):
+            Psi_all = np.concatenate(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p)
+            return Psi_all[source], np.ones(source.shape[0], dtype=bool)
+        if all(part is None for part in rows.psi):
+            return np.empty((source.shape[0], n, p)), np.zeros(source.shape[0], dtype=bool)
+        Psi_all = np.empty((total, n, p))
+        known = np.zeros(total, dtype=bool)
+        offset = 0
+        for psi_part, seq_part in zip(rows.psi, rows.seq, strict=True):
+            k = int(seq_part.shape[0])
+            if psi_part is not None:
+                Psi_all[offset : offset + k] = psi_part
+                known[offset : offset + k] = True
+            offset += k
+        return Psi_all[source], known[source]
 
     def _inputs(self, rows: _Rows) -> np.ndarray | None:
         if all(part is None for part in rows.u):
