@@ -30,12 +30,14 @@ Ingest of one micro-batch (`Fleet.ingest`):
 
 from __future__ import annotations
 
+import json
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Final, cast
 
+import msgpack
 import numpy as np
 
 from schemas import codec, limits
@@ -65,6 +67,7 @@ __all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome",
 
 _NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
+_SEQ_HINT_BYTES: Final = 4096  # refused payloads up to this size are parsed for their seq
 _VECTOR_MIN: Final = 8  # fewer single Samples of one layout are decoded one by one
 _ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
 
@@ -111,6 +114,22 @@ def report_for(exc: InvalidArgumentError, plant_id: str | None, seq: int | None 
         field=exc.argument[:4000], expected=exc.expected[:4000], received=exc.received[:4000],
         seq=seq,
     )
+
+
+def _seq_hint(payload: bytes, encoding: str) -> int | None:
+    """The seq a refused sample claims, for its ErrorReport, if it is cheap to tell: small
+    payloads only, plain msgpack / JSON data (nothing is evaluated), None otherwise."""
+    if len(payload) > _SEQ_HINT_BYTES:
+        return None
+    try:
+        data = json.loads(payload) if encoding.startswith(codec.JSON_ENCODING) else \
+            msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception:  # anything undecodable simply has no hint
+        return None
+    seq = data.get("seq") if isinstance(data, dict) else None
+    if isinstance(seq, list) and seq:
+        seq = seq[0]
+    return seq if type(seq) is int and 0 <= seq < 2**63 else None
 
 
 class _TokenBucket:
@@ -610,7 +629,8 @@ class Fleet:
         except SchemaError as exc:
             result.received += 1
             result.rejected += 1
-            self._reject(plant, plant.plant_id, report_for(exc, plant.plant_id), now,
+            self._reject(plant, plant.plant_id,
+                         report_for(exc, plant.plant_id, _seq_hint(payload, encoding)), now,
                          result.out)
             return
         result.received += batch.K

@@ -254,6 +254,7 @@ def test_bad_input_is_reported_and_changes_nothing(session: zenoh.Session) -> No
     assert shape_report.field == "psi"
     assert shape_report.expected == "shape (2, 10)"
     assert shape_report.received == "shape (2, 4)"
+    assert shape_report.seq == half  # the refused sample's own seq
     assert [r.code for k, r in reports if k == keys.plant_key("bad-nobody", "error")] == [
         "unknown_plant"]
 
