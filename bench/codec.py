@@ -10,10 +10,14 @@ and the fast path (``decode_sample_fast``, given the PlantSpec and given a preco
 SampleLayout), the same for a 1,000-sample SampleBatch (µs per sample), and encode.
 Then the service's hot paths (msgpack only): 2,000 single-Sample messages of as many plants
 (seq of mixed widths) decoded one by one and at once (``decode_canonical_samples``), µs per
-sample; and a ParamUpdate encoded through the model, directly (``encode_param_update``) and
-1,000 at once (``encode_param_updates``, µs per message).
+sample; a 100-sample SampleBatch with Ψ as the worker decodes it (``decode_samples_fast``:
+the positional parser of our own layout, "after"), the same call with that parser switched
+off (the general fast path it falls back to, "before") and the model path, µs per message
+(and per sample in a summary line); and a ParamUpdate encoded through the model, directly
+(``encode_param_update``) and 1,000 at once (``encode_param_updates``, µs per message).
 Targets (issue "wire contract"): single Sample ≤ 3 µs, batch ≤ 0.1 µs/sample, fast path,
-msgpack; 2,000 singles at once ≤ 0.3 µs/sample; a direct ParamUpdate ≤ 2 µs.
+msgpack; 2,000 singles at once ≤ 0.3 µs/sample; a 100-sample batch ≤ 8 µs per message
+(≥ 10⁶ samples/s end to end); a direct ParamUpdate ≤ 2 µs.
 """
 
 from __future__ import annotations
@@ -31,12 +35,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from schemas import codec
 from schemas.codec import (
+    FastBatch,
     SampleLayout,
     decode,
     decode_batch_fast,
     decode_canonical_samples,
     decode_sample_fast,
+    decode_samples_fast,
     encode,
     encode_param_update,
     encode_param_updates,
@@ -46,8 +53,10 @@ from schemas.messages import ParamUpdate, PlantSpec, Sample, SampleBatch
 
 TARGETS = {("decode single", "fast (PlantSpec)"): 3.0, ("decode batch", "fast (PlantSpec)"): 0.1,
            ("decode 2000 singles", "decode_canonical_samples"): 0.3,
+           ("decode 100-batch", "decode_samples_fast"): 8.0,
            ("encode ParamUpdate", "encode_param_update"): 2.0}
 SINGLES = 2000  # messages of the "decode 2000 singles" case
+WORKER_K = 100  # samples of the "decode 100-batch" case (per message: one call)
 UPDATES = 1000  # rows of encode_param_updates
 #: Items one call of a case handles (its time is divided by this; 0: the batch's K), and the
 #: unit printed; other cases handle one message.
@@ -130,6 +139,31 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
     def at_once() -> None:
         assert decode_canonical_samples(singles, layout).ok.all()
 
+    batch = SampleBatch(seq=list(range(100_000, 100_000 + WORKER_K)),
+                        t=0.01 * np.arange(WORKER_K), y=rng.normal(size=(WORKER_K, 2)),
+                        psi=rng.normal(size=(WORKER_K, 2, 6)))
+    worker = encode(batch)
+    assert codec._canonical_batch(worker, layout) is not None
+
+    def positional() -> FastBatch:
+        return decode_samples_fast(worker, enc, layout)
+
+    def general() -> FastBatch:
+        """The same call with the positional parser off (the attribute swap costs ~0.1 µs)."""
+        parser = codec._canonical_batch
+        codec._canonical_batch = _not_canonical
+        try:
+            return decode_samples_fast(worker, enc, layout)
+        finally:
+            codec._canonical_batch = parser
+
+    def model_path() -> None:
+        layout.spec.check_batch(decode(worker, enc, SampleBatch))
+
+    a, b = positional(), general()
+    assert all(x is y is None or (x is not None and y is not None and x.tobytes() == y.tobytes())
+               for x, y in zip(a, b, strict=True)), "the two paths disagree"
+
     n, p = 2, 6
     ids = [f"plant-{i:05d}" for i in range(UPDATES)]
     columns = (np.arange(UPDATES) % 3, 100_000 + 10 * np.arange(UPDATES), rng.normal(size=UPDATES),
@@ -143,6 +177,9 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
     return {
         ("decode 2000 singles", "decode_sample_fast ×N"): {"msgpack": one_by_one},
         ("decode 2000 singles", "decode_canonical_samples"): {"msgpack": at_once},
+        ("decode 100-batch", "model path"): {"msgpack": model_path},
+        ("decode 100-batch", "general fast path"): {"msgpack": general},
+        ("decode 100-batch", "decode_samples_fast"): {"msgpack": positional},
         ("encode ParamUpdate", "model + encode"): {
             "msgpack": lambda: encode(ParamUpdate(**fields))},
         ("encode ParamUpdate", "encode (built model)"): {"msgpack": lambda: encode(update)},
@@ -151,6 +188,11 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
         ("encode ParamUpdate", f"×{UPDATES} at once"): {
             "msgpack": lambda: encode_param_updates(ids, *columns)},
     }
+
+
+def _not_canonical(payload: bytes, layout: SampleLayout) -> None:
+    """Stands in for `codec._canonical_batch` to time the general path."""
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -185,6 +227,12 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(f"{median:8.3f} [{low:7.3f}-{high:7.3f}]")
         print(f"{case:19s} {path:25s} {cells[0]:>24s} {cells[1]:>24s}  {unit}")
     print()
+    before = results[("decode 100-batch", "general fast path", "msgpack")]
+    after = results[("decode 100-batch", "decode_samples_fast", "msgpack")]
+    print(f"{WORKER_K}-sample (2, 6) batch with Ψ, decode_samples_fast: before (general fast "
+          f"path) {before:.2f} µs/message = {before / WORKER_K:.3f} µs/sample; after "
+          f"(positional) {after:.2f} µs/message = {after / WORKER_K:.3f} µs/sample "
+          f"({before / after:.1f}×)")
     for (case, path), target in TARGETS.items():
         got = results[(case, path, "msgpack")]
         verdict = "meets" if got <= target else "misses"

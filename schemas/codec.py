@@ -14,7 +14,9 @@ Public API
     exactly the rules of ``Sample`` / ``SampleBatch`` validation followed by
     ``PlantSpec.check_sample`` / ``check_batch``. Anything the fast checks do not accept outright
     is handed to that model path, so the fast path accepts and refuses the same payloads with the
-    same errors; it is only faster on the accepted ones.
+    same errors; it is only faster on the accepted ones. msgpack bytes exactly as
+    :func:`encode` writes them are read by position first, without unpacking: a Sample by
+    ``decode_sample_fast``, a SampleBatch by ``decode_batch_fast`` and ``decode_samples_fast``.
 ``decode_canonical_samples(payloads, layout) -> CanonicalSamples``
     Many single-Sample msgpack payloads of one plant layout at once, vectorised; decodes the
     rows in the exact layout :func:`encode` writes (the rest is left to the per-message path).
@@ -1184,14 +1186,18 @@ class _Plan(NamedTuple):
 class _Plans(dict[int, _Plan]):
     """The canonical layouts of one (n, m, p, library, inputs_required), by
     ``length << 4 | seq width``. Equal and hashed by that key (which determines the contents),
-    so that a SampleLayout holding it stays hashable: the service keys dicts by layout."""
+    so that a SampleLayout holding it stays hashable: the service keys dicts by layout.
 
-    __slots__ = ("by_length", "key")
+    ``batches`` holds the SampleBatch layouts of the same plant, built on first use per batch
+    size K (see `_batch_plans`)."""
+
+    __slots__ = ("batches", "by_length", "key")
 
     def __init__(self, key: tuple[int, int, int, bool, bool], plans: list[_Plan]) -> None:
         super().__init__((plan.length << 4 | plan.width, plan) for plan in plans)
         assert len(self) == len(plans), "a length and a seq width determine the layout"
         self.key = key
+        self.batches: dict[int, dict[int, _BatchPlan]] = {}
         self.by_length: dict[int, list[_Plan]] = {}
         for plan in plans:
             self.by_length.setdefault(plan.length, []).append(plan)
@@ -1772,6 +1778,223 @@ def _fast_batch(obj: Any, payload: bytes, fmt: Format, layout: SampleLayout) -> 
     return _new_tuple(FastBatch, (seq, t, y, u, psi))
 
 
+# --- the canonical SampleBatch ------------------------------------------------------------------
+
+
+class _BatchPlan(NamedTuple):
+    """Where everything after seq sits in one canonical SampleBatch layout: one K, u and Ψ
+    present or nil. seq's ints vary in width, so offsets are from the end of the ints (the
+    payload's length minus `tail`); the values lie in ``[t0, t1)``, ``[y0, y1)``, … there."""
+
+    t_tpl: bytes  # at 0: t's key + ext header
+    t0: int
+    t1: int
+    t_shape: tuple[int, ...]
+    y_tpl: bytes  # at t1: y's key + ext header
+    y0: int
+    y1: int
+    y_shape: tuple[int, ...]
+    u_tpl: bytes  # at y1: u's key + ext header, or _U_NIL
+    u0: int | None  # None if nil
+    u1: int
+    u_shape: tuple[int, ...]
+    psi_tpl: bytes  # at u1: Ψ's key + ext header, or _PSI_NIL
+    psi0: int | None  # Ψ's values [psi0, tail), None if nil
+    tail: int
+    psi_shape: tuple[int, ...]
+
+
+#: Batch sizes whose plans one layout keeps (a device may vary K; a hostile one cannot make
+#: a layout hold more than this many).
+_BATCH_PLANS_SIZE: Final = 256
+#: The first byte that is not a positive fixint (ends a run of them).
+_HIGH_BYTE: Final = re.compile(rb"[\x80-\xff]")
+#: Each byte as a bytes object (the head byte of a run, to strip).
+_HEAD_BYTES: Final = tuple(bytes((b,)) for b in range(256))
+#: At most this many runs of one width in seq (a strictly increasing seq in shortest form has
+#: at most 5: fixint, uint 8, 16, 32, 64); more goes to the general path.
+_SEQ_MAX_RUNS: Final = 8
+_U1: Final = np.dtype(np.uint8)
+_I8: Final = np.dtype(np.int64)
+
+
+def _ext_head(shape: tuple[int, ...]) -> bytes:
+    """The msgpack ext header and array header our encoder writes before the values of a
+    float64 array of `shape` (what `_ext_header` gives, computed without building the array:
+    a batch's Ψ may be megabytes). The ext length 1 + 4·ndim + 8·∏dims is odd, never a fixext
+    size above 1, so msgpack's shortest form is ext 8/16/32."""
+    size = 1 + 4 * len(shape) + 8 * math.prod(shape)
+    if size <= 0xFF:
+        head = bytes((0xC7, size, EXT_ARRAY))
+    elif size <= 0xFFFF:
+        head = b"\xc8" + size.to_bytes(2, "big") + bytes((EXT_ARRAY,))
+    else:
+        head = b"\xc9" + size.to_bytes(4, "big") + bytes((EXT_ARRAY,))
+    return head + _HEADER_STRUCTS[len(shape)].pack(len(shape), *shape)
+
+
+def _batch_plans(plans: _Plans, K: int) -> dict[int, _BatchPlan]:
+    """The canonical SampleBatch layouts of K rows that `plans`' plant accepts (u nil only if
+    its inputs are not required, Ψ nil only with a library), by `tail`. Cached in `plans`.
+
+    Tails are distinct: only "u, no Ψ" and "Ψ, no u" could meet, and their lengths differ by
+    8·K·(m − n·p) − 4 ± (a difference of ext header lengths, at most 3), never a multiple of 8.
+    """
+    n, m, p, library, inputs_required = plans.key
+    t_tpl = b"\xa1t" + _ext_head((K,))
+    y_tpl = b"\xa1y" + _ext_head((K, n))
+    u_full = b"\xa1u" + _ext_head((K, m))
+    psi_full = b"\xa3psi" + _ext_head((K, n, p))
+    found: dict[int, _BatchPlan] = {}
+    for with_u in (False, True):
+        for with_psi in (False, True):
+            if not ((with_u or not inputs_required) and (with_psi or library)):
+                continue
+            t0 = len(t_tpl)
+            t1 = t0 + 8 * K
+            y0 = t1 + len(y_tpl)
+            y1 = y0 + 8 * K * n
+            u_tpl = u_full if with_u else _U_NIL
+            u1 = y1 + len(u_tpl) + (8 * K * m if with_u else 0)
+            psi_tpl = psi_full if with_psi else _PSI_NIL
+            tail = u1 + len(psi_tpl) + (8 * K * n * p if with_psi else 0)
+            assert tail not in found, "a tail determines the layout"
+            found[tail] = _BatchPlan(
+                t_tpl, t0, t1, (K,), y_tpl, y0, y1, (K, n), u_tpl,
+                y1 + len(u_tpl) if with_u else None, u1, (K, m), psi_tpl,
+                u1 + len(psi_tpl) if with_psi else None, tail, (K, n, p))
+    if len(plans.batches) >= _BATCH_PLANS_SIZE:
+        plans.batches.clear()
+    plans.batches[K] = found
+    return found
+
+
+def _seq_runs(payload: bytes, at: int, K: int) -> tuple[IntArray, int] | None:
+    """seq's K ints at `at` when their widths vary: (int64 array, position after them), or
+    None unless they are msgpack uints ≤ 2^63-1 in at most _SEQ_MAX_RUNS runs of one width.
+
+    Why: a seq crossing 128, 256, 2^16 or 2^32 is written in two widths; each run of one
+    width is measured at C speed (the head bytes at the run's stride, stripped) and read by
+    one strided numpy view, and the views are joined (and converted) in one call."""
+    views: list[npt.NDArray[Any]] = []
+    left = K
+    end = len(payload)
+    for _ in range(_SEQ_MAX_RUNS):
+        if at >= end:
+            return None
+        first = payload[at]
+        width = _SEQ_WIDTHS[first]
+        if width == 0:  # fixints up to the first byte ≥ 0x80 (at least one: `first`)
+            high = _HIGH_BYTE.search(payload, at, at + left)
+            run = (min(end, at + left) if high is None else high.start()) - at
+            views.append(np.frombuffer(payload, _U1, run, at))
+            at += run
+        elif width != _NO_WIDTH:
+            stride = width + 1
+            heads = payload[at : at + stride * left : stride]
+            run = len(heads) - len(heads.lstrip(_HEAD_BYTES[first]))
+            if at + stride * run > end:
+                run -= 1  # the last head's value is cut off
+            if run == 0:
+                return None
+            if width == 8 and not payload[at + 1 : at + stride * run : stride].isascii():
+                return None  # a uint 64 of 2^63 or more
+            views.append(np.ndarray((run,), _BE_UINTS[width], payload, at + 1, (stride,)))
+            at += stride * run
+        else:
+            return None
+        left -= run
+        if left == 0:
+            return np.concatenate(views, dtype=_I8, casting="unsafe"), at
+    return None
+
+
+def _canonical_batch(payload: bytes, layout: SampleLayout) -> FastBatch | None:
+    """The SampleBatch exactly as `encode` writes it (keys in field order, seq as an array of
+    msgpack uints, t / y / u / Ψ as ext 1 or u / Ψ nil), parsed by position without
+    unpacking; None for any other payload (which then takes the general fast path). Accepts
+    a subset of what that path does, with the same values.
+
+    Why: the service decodes every SampleBatch it receives; unpacking, the structure scan and
+    the per-field checks of the general path cost ~25 µs for a 100-sample message, about four
+    times what reading it by position costs. seq's array header gives K; its ints (one width:
+    one strided check and view; mixed widths: `_seq_runs`) give where the rest starts; the
+    bytes that remain select one `_BatchPlan`, whose fixed bytes must then be exactly there,
+    every value finite, seq strictly increasing.
+    """
+    size = len(payload)
+    head = payload[8] if size > 11 else 0
+    if 0x91 <= head <= 0x9F:
+        K = head - 0x90
+        at = 9
+    elif head == 0xDC:
+        K = payload[9] << 8 | payload[10]
+        at = 11
+        if not 1 <= K <= limits.MAX_BATCH:
+            return None
+    else:
+        return None
+    if not payload.startswith(_CANONICAL_PREFIX):
+        return None
+    # seq: in the usual case one width throughout (one strided look at the head bytes).
+    first = payload[at]
+    width = _SEQ_WIDTHS[first]
+    stride = width + 1
+    end = at + stride * K
+    uniform = end <= size
+    if width == 0 and uniform and payload[at:end].isascii():
+        seq: IntArray = np.frombuffer(payload, _U1, K, at).astype(_I8)
+    elif (width and width != _NO_WIDTH and uniform
+            and payload[at:end:stride].count(first) == K):
+        if width == 8 and not payload[at + 1 : end : stride].isascii():
+            return None  # a uint 64 of 2^63 or more
+        seq = np.ndarray((K,), _BE_UINTS[width], payload, at + 1, (stride,)).astype(_I8)
+    else:
+        runs = _seq_runs(payload, at, K)
+        if runs is None:
+            return None
+        seq, end = runs
+    plans = layout.canonical.plans
+    by_tail = plans.batches.get(K)
+    if by_tail is None:
+        by_tail = _batch_plans(plans, K)
+    plan = by_tail.get(size - end)
+    if plan is None or (K > 1 and np.count_nonzero(seq[1:] <= seq[:-1])):
+        return None
+    (t_tpl, t0, t1, t_shape, y_tpl, y0, y1, y_shape, u_tpl, u0, u1, u_shape, psi_tpl, psi0,
+     tail, psi_shape) = plan
+    if not (payload.startswith(t_tpl, end) and payload.startswith(y_tpl, end + t1)
+            and payload.startswith(u_tpl, end + y1) and payload.startswith(psi_tpl, end + u1)):
+        return None
+    # Finite values: see _canonical_sample (a look at the last byte of every float64 first).
+    data = payload[end + t0 : end + t1]  # a fresh, aligned bytes object the array keeps
+    top = data[7::8]
+    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+        return None
+    t = _wrap(t_shape, _F8, data)
+    data = payload[end + y0 : end + y1]
+    top = data[7::8]
+    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+        return None
+    y = _wrap(y_shape, _F8, data)
+    u: FloatArray | None = None
+    if u0 is not None:
+        data = payload[end + u0 : end + u1]
+        top = data[7::8]
+        if (0x7F in top or 0xFF in top) and not _all_finite(data):
+            return None
+        u = _wrap(u_shape, _F8, data)
+    psi: FloatArray | None = None
+    if psi0 is not None:
+        data = payload[end + psi0 : end + tail]
+        top = data[7::8]
+        if (0x7F in top or 0xFF in top) and not _all_finite(data):
+            return None
+        psi = _wrap(psi_shape, _F8, data)
+    seq.setflags(write=False)
+    return _new_tuple(FastBatch, (seq, t, y, u, psi))
+
+
 def _fast_plain(data: object, encoding: str) -> tuple[Any, bytes, Format]:
     """Encoding, size and parse: exactly the model path's, without its hooks (see _fast_map)."""
     fmt = _FORMATS.get(encoding) if type(encoding) is str else None
@@ -1829,8 +2052,16 @@ def decode_sample_fast(
 
 def decode_batch_fast(data: bytes, encoding: str, spec: PlantSpec | SampleLayout) -> FastBatch:
     """A SampleBatch payload as a FastBatch; the fast twin of ``decode(…, SampleBatch)`` +
-    ``spec.check_batch`` (same verdicts, values and errors)."""
-    layout = _layout(spec)
+    ``spec.check_batch`` (same verdicts, values and errors).
+
+    msgpack bytes in the layout our own encoder writes are read by position
+    (`_canonical_batch`); anything else takes the general fast path."""
+    layout = spec if type(spec) is SampleLayout else _layout(spec)
+    if (encoding == MSGPACK_ENCODING and type(data) is bytes
+            and 0 < len(data) <= limits.MAX_PAYLOAD_BYTES):
+        canonical = _canonical_batch(data, layout)
+        if canonical is not None:
+            return canonical
     obj, payload, fmt = _fast_plain(data, encoding)
     try:
         return _fast_batch(obj, payload, fmt, layout)
@@ -1844,9 +2075,16 @@ def decode_samples_fast(
     """A Sample *or* a SampleBatch payload (the two share the ``…/sample`` key) as a FastBatch.
 
     A payload whose ``seq`` is an array (a msgpack / JSON array, or an ext) is a SampleBatch;
-    anything else is a Sample, returned as a batch of K = 1.
+    anything else is a Sample, returned as a batch of K = 1. A SampleBatch in msgpack bytes
+    as our own encoder writes it is read by position (`_canonical_batch`), as in
+    :func:`decode_batch_fast`.
     """
-    layout = _layout(spec)
+    layout = spec if type(spec) is SampleLayout else _layout(spec)
+    if (encoding == MSGPACK_ENCODING and type(data) is bytes
+            and 0 < len(data) <= limits.MAX_PAYLOAD_BYTES):  # the service's hot path
+        canonical = _canonical_batch(data, layout)
+        if canonical is not None:
+            return canonical
     obj, payload, fmt = _fast_plain(data, encoding)
     if type(obj) is dict and type(obj.get("seq")) in (list, slice):
         try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import pickle
 import struct
 from collections.abc import Callable
+from functools import partial
 from typing import Any, TypeVar
 
 import msgpack
@@ -21,7 +22,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from pydantic import ValidationError
 
-from schemas import codec
+from schemas import codec, limits
 from schemas.codec import (
     CanonicalSamples,
     SampleLayout,
@@ -34,7 +35,7 @@ from schemas.codec import (
 )
 from schemas.errors import SchemaError
 from schemas.library import CandidateLibrary
-from schemas.messages import ParamUpdate, PlantSpec, Sample
+from schemas.messages import ParamUpdate, PlantSpec, Sample, SampleBatch
 
 MSGPACK = "application/msgpack"
 T = TypeVar("T")
@@ -671,3 +672,400 @@ def test_many_param_updates_refuse_columns_of_another_length() -> None:
     error = outcome(lambda: updates(ids, [3, *columns[1:]]))
     assert isinstance(error, SchemaError)
     assert error.argument == "epoch"
+
+
+# --- the canonical SampleBatch (decode_batch_fast / decode_samples_fast) -------------------------
+#
+# The oracle is the model path: ``decode(…, SampleBatch)`` + ``PlantSpec.check_batch``. Every
+# payload, valid or not, must get the same verdict from the fast functions, the same values bit
+# for bit, or the same SchemaError (argument, expected, received).
+
+
+def batch_payload(seq: Any, t: Any, y: Any, u: Any, psi: Any, **extra: Any) -> bytes:
+    """A SampleBatch laid out as the service's encoder writes it (every field, in order), from
+    msgpack + struct only; arrays are written as given (any shape), `extra` appended."""
+    fields = {"v": 1, "seq": seq, "t": t, "y": y, "u": u, "psi": psi, **extra}
+    out: bytes = msgpack.packb({key: ext(value) if isinstance(value, np.ndarray) else value
+                                for key, value in fields.items()})
+    return out
+
+
+def model_batch(payload: object, spec: PlantSpec) -> SampleBatch | SchemaError:
+    try:
+        batch = decode(payload, MSGPACK, SampleBatch)  # type: ignore[arg-type]
+        spec.check_batch(batch)
+    except SchemaError as error:
+        return error
+    return batch
+
+
+def general_samples(payload: object, layout: SampleLayout) -> Any:
+    """decode_samples_fast without the positional batch parser (the path it falls back to)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(codec, "_canonical_batch", lambda *args: None)
+        return outcome(lambda: codec.decode_samples_fast(payload, MSGPACK, layout))  # type: ignore[arg-type]
+
+
+def assert_same_outcome(got: Any, want: Any) -> None:
+    """Equal SchemaErrors, or equal batches: seq as int64, every column bit for bit, and the
+    fast result's arrays read-only, C-contiguous, aligned."""
+    if isinstance(want, SchemaError):
+        assert isinstance(got, SchemaError), f"accepted what the model refuses: {want}"
+        assert (got.argument, got.expected, got.received) == (
+            want.argument, want.expected, want.received)
+        return
+    assert isinstance(got, codec.FastBatch), got
+    assert got.seq.dtype == np.int64
+    assert got.seq.tolist() == list(want.seq)
+    for name in ("t", "y", "u", "psi"):
+        mine, theirs = getattr(got, name), getattr(want, name)
+        assert same(mine, theirs), name
+        if mine is not None:
+            assert mine.dtype == np.float64
+    for array in got[:5]:
+        if array is not None:
+            assert array.flags.c_contiguous
+            assert array.flags.aligned
+            assert not array.flags.writeable
+
+
+def check_batch_payload(payload: Any, layout: SampleLayout) -> SampleBatch | SchemaError:
+    """Both fast functions against the model path (and decode_samples_fast against its general
+    path, for payloads that are Samples or not messages at all); returns the model's verdict."""
+    want = model_batch(payload, layout.spec)
+    assert_same_outcome(outcome(lambda: codec.decode_batch_fast(payload, MSGPACK, layout)), want)
+    many = outcome(lambda: codec.decode_samples_fast(payload, MSGPACK, layout))
+    general = general_samples(payload, layout)
+    if isinstance(general, SchemaError):
+        assert isinstance(many, SchemaError)
+        assert (many.argument, many.expected, many.received) == (
+            general.argument, general.expected, general.received)
+    else:
+        assert isinstance(many, codec.FastBatch)
+        assert many.seq.tolist() == general.seq.tolist()
+        for name in ("t", "y", "u", "psi"):
+            assert same(getattr(many, name), getattr(general, name)), name
+    if not isinstance(want, SchemaError):
+        assert_same_outcome(many, want)
+    return want
+
+
+def canonical_batch(payload: object, layout: SampleLayout) -> bool:
+    return type(payload) is bytes and codec._canonical_batch(payload, layout) is not None
+
+
+BATCH_SPECS = [
+    *SPECS.values(),
+    PlantSpec(n_states=1, n_params=1, dt=0.01),
+    PlantSpec(n_states=4, n_params=8, n_inputs=3, dt=0.01),
+    PlantSpec(library=CandidateLibrary.polynomial(2, 1, degree=1), dt=0.01),
+    PlantSpec(library=CandidateLibrary.polynomial(3, 2, degree=2), dt=0.01),  # (3, 2, 63)
+]
+BATCH_LAYOUTS = [SampleLayout.of(spec) for spec in BATCH_SPECS]
+SEQ_MAX = 2**63 - 1
+
+
+def mixed_seq(K: int, rng: np.random.Generator, start: int | None = None) -> list[int]:
+    """K strictly increasing seqs, often crossing a msgpack width (128, 256, 2^16, 2^32)."""
+    if start is None:
+        start = int(rng.choice([0, 100, 120, 250, 65_500, 2**32 - 40, 2**63 - 10_000]))
+    steps = rng.integers(1, 1 + int(rng.choice([1, 3, 1000, 2**20])), K - 1).tolist()
+    seq = [start]
+    for step in steps:  # Python ints: no int64 overflow near 2^63
+        seq.append(seq[-1] + int(step))
+    return seq if seq[-1] <= SEQ_MAX else [x - (seq[-1] - SEQ_MAX) for x in seq]
+
+
+def columns(layout: SampleLayout, K: int, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """t, y, u, Ψ of K rows, with some special (finite) values."""
+    n, m, p = layout.n, layout.m, layout.p
+    specials = np.array([0.0, -0.0, 5e-324, -1.7976931348623157e308, 2.0**53, 1e-300])
+
+    def values(*shape: int) -> np.ndarray:
+        out = rng.normal(0.0, 10.0 ** int(rng.integers(-3, 4)), shape)
+        mask = rng.random(shape) < 0.1
+        out[mask] = rng.choice(specials, int(mask.sum()))
+        return out
+
+    return values(K), values(K, n), values(K, m), values(K, n, p)
+
+
+def test_our_batch_encoding_is_the_reference_layout_and_takes_the_positional_parser(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rng = np.random.default_rng(11)
+
+    def nothing_else(*args: Any) -> Any:
+        raise AssertionError("a canonical batch was unpacked or sent to the model path")
+
+    cases = []
+    for layout in BATCH_LAYOUTS:
+        for K in (1, 2, 15, 16, 40, 300):
+            t, y, u, psi = columns(layout, K, rng)
+            for with_u in (False, True):
+                for with_psi in (False, True):
+                    if (layout.inputs_required and not with_u) or not (layout.library
+                                                                       or with_psi):
+                        continue
+                    batch = SampleBatch(seq=mixed_seq(K, rng), t=t, y=y,
+                                        u=u if with_u else None, psi=psi if with_psi else None)
+                    payload = encode(batch)
+                    assert payload == batch_payload(batch.seq, t, y, batch.u, batch.psi)
+                    cases.append((payload, layout, batch))
+    monkeypatch.setattr(codec, "_unpack", nothing_else)
+    monkeypatch.setattr(codec, "_model_batch", nothing_else)
+    for payload, layout, batch in cases:
+        for spec in (layout, layout.spec):
+            for fast in (codec.decode_batch_fast, codec.decode_samples_fast):
+                assert_same_outcome(fast(payload, MSGPACK, spec), batch)
+    monkeypatch.undo()
+    for payload, layout, _ in cases[::7]:
+        assert_same_outcome(codec.decode_batch_fast(payload, MSGPACK, layout),
+                            model_batch(payload, layout.spec))
+
+
+def test_the_ext_headers_equal_msgpacks_at_every_length_form() -> None:
+    """ext 8 / 16 / 32 around their limits, and empty u rows (m = 0)."""
+    for shape in [(1,), (31,), (32,), (4095, 2), (4096, 2), (4, 0), (300, 2), (100, 3, 30),
+                  (4096, 1, 1), (2, 32, 1024)]:
+        assert codec._ext_head(shape) == codec._ext_header(shape), shape
+
+
+def test_seq_in_every_width_and_mixed_and_at_the_limits() -> None:
+    layout = LAYOUTS["psi+u (1, 3)"]
+    rng = np.random.default_rng(12)
+    seqs_ = [[0], [127], [0, 1, 2, 127], [127, 128], [128, 255, 256], [255, 65_535, 65_536],
+             [2**32 - 1, 2**32], [2**63 - 2, 2**63 - 1], [0, 128, 256, 65_536, 2**32, 2**62],
+             list(range(100, 1100)), list(range(65_000, 66_000, 3))]
+    for seq in seqs_:
+        K = len(seq)
+        t, y, u, psi = columns(layout, K, rng)
+        payload = batch_payload(seq, t, y, u, psi)
+        assert isinstance(check_batch_payload(payload, layout), SampleBatch)
+        assert canonical_batch(payload, layout), seq
+    y, psi = np.ones((2, 1)), np.ones((2, 1, 3))
+    refused: dict[str, list[Any]] = {
+        "2^63": [1, 2**63], "2^63 uint 64 only": [2**63 - 1, 2**63], "2^64-1": [0, 2**64 - 1],
+        "equal": [5, 5], "decreasing": [6, 5],
+        "negative": [-1, 5], "a float": [1, 2.0], "true": [True, 2], "nil": [None, 3],
+        "a string": [1, "2"], "not increasing late": [126, 127, 128, 128],
+    }
+    for name, seq in refused.items():
+        rows = len(seq)
+        payload = batch_payload(seq, np.zeros(rows), np.ones((rows, 1)), None,
+                                np.ones((rows, 1, 3)))
+        assert isinstance(check_batch_payload(payload, layout), SchemaError), name
+        assert not canonical_batch(payload, layout), name
+    # Valid msgpack our encoder does not write: non-shortest ints, a 16-bit array header for
+    # a short seq. Not all of it is parsed by position, but all of it agrees with the model.
+    base = batch_payload([1, 2], np.zeros(2), y, None, psi)
+    wide = base.replace(b"\xa3seq\x92\x01\x02", b"\xa3seq\x92\xcc\x01\xcf" + bytes(7) + b"\x02")
+    wide_all = base.replace(b"\xa3seq\x92\x01\x02", b"\xa3seq\x92\xcd\x00\x01\xcd\x00\x02")
+    long_header = base.replace(b"\xa3seq\x92", b"\xa3seq\xdc\x00\x02")
+    for payload in (wide, wide_all, long_header):
+        assert payload != base
+        assert isinstance(check_batch_payload(payload, layout), SampleBatch)
+    # Widths alternating (more runs than a shortest-form seq can have): the general path's.
+    K = 12
+    ints = b"".join(bytes((i,)) if i % 2 else b"\xcc" + bytes((i,)) for i in range(K))
+    many_runs = batch_payload(list(range(K)), np.zeros(K), np.ones((K, 1)), None,
+                              np.ones((K, 1, 3))).replace(bytes(range(K)), ints, 1)
+    assert isinstance(check_batch_payload(many_runs, layout), SampleBatch)
+    assert not canonical_batch(many_runs, layout)
+
+
+def test_batch_sizes_from_one_to_the_limit_and_beyond() -> None:
+    layout = LAYOUTS["lib (1, 2)"]
+    for K in (1, limits.MAX_BATCH):
+        payload = batch_payload(list(range(K)), np.zeros(K), np.ones((K, 1)), None, None)
+        assert isinstance(check_batch_payload(payload, layout), SampleBatch)
+        assert canonical_batch(payload, layout)
+    for K in (0, limits.MAX_BATCH + 1):
+        payload = batch_payload(list(range(K)), np.zeros(K), np.ones((K, 1)), None, None)
+        assert isinstance(check_batch_payload(payload, layout), SchemaError)
+        assert not canonical_batch(payload, layout)
+
+
+def test_the_rules_of_the_model_hold_on_the_canonical_layout() -> None:
+    """Canonical-looking payloads breaking one rule each: refused alike, never by position."""
+    rng = np.random.default_rng(13)
+    for layout in BATCH_LAYOUTS:
+        K = 6
+        n, m, p = layout.n, layout.m, layout.p
+        seq = mixed_seq(K, rng)
+        t, y, u, psi = columns(layout, K, rng)
+        u_ok = u if layout.inputs_required or m else None
+        psi_ok = None if layout.library else psi
+        assert isinstance(check_batch_payload(batch_payload(seq, t, y, u_ok, psi_ok), layout),
+                          SampleBatch)
+        variants: dict[str, bytes] = {
+            "t short": batch_payload(seq, t[1:], y, u_ok, psi_ok),
+            "t 2-D": batch_payload(seq, t[:, None], y, u_ok, psi_ok),
+            "y short": batch_payload(seq, t, y[1:], u_ok, psi_ok),
+            "y wrong n": batch_payload(seq, t, np.ones((K, n + 1)), u_ok, psi_ok),
+            "u wrong m": batch_payload(seq, t, y, np.ones((K, m + 1)), psi_ok),
+            "u short": batch_payload(seq, t, y, u[1:], psi_ok),
+            "psi wrong p": batch_payload(seq, t, y, u_ok, np.ones((K, n, p + 1))),
+            "psi wrong n": batch_payload(seq, t, y, u_ok, np.ones((K, n + 1, p))),
+            "psi short": batch_payload(seq, t, y, u_ok, psi[1:]),
+            "no psi": batch_payload(seq, t, y, u_ok, None),
+            "no u": batch_payload(seq, t, y, None, psi_ok),
+            "an extra key": batch_payload(seq, t, y, u_ok, psi_ok, K=K),
+        }
+        for name, column in (("t", t), ("y", y), ("u", u), ("psi", psi)):
+            for bad in (np.nan, np.inf, -np.inf) if column.size else ():
+                broken = column.copy()
+                broken.flat[int(rng.integers(0, broken.size))] = bad
+                fields = {"t": t, "y": y, "u": u_ok, "psi": psi_ok, name: broken}
+                variants[f"{name} {bad}"] = batch_payload(seq, **fields)
+        variants["v 2"] = variants["no u"].replace(b"\xa1v\x01", b"\xa1v\x02")
+        variants["trailing byte"] = batch_payload(seq, t, y, u_ok, psi_ok) + b"\xc0"
+        for name, payload in variants.items():
+            verdict = check_batch_payload(payload, layout)
+            if isinstance(verdict, SchemaError):
+                assert not canonical_batch(payload, layout), (name, layout)
+
+
+def _value_ranges(payload: bytes, layout: SampleLayout) -> tuple[set[int], set[int]]:
+    """The byte positions of seq's ints and of the float64 values of a canonical batch."""
+    head = payload[8]
+    K, at = (head - 0x90, 9) if head != 0xDC else (payload[9] << 8 | payload[10], 11)
+    parsed = codec._canonical_batch(payload, layout)
+    assert parsed is not None
+    plans = layout.canonical.plans.batches[K]
+    for tail, plan in plans.items():
+        end = len(payload) - tail
+        if payload.startswith(plan.t_tpl, end) and payload.startswith(plan.psi_tpl, end + plan.u1):
+            break
+    ranges = [(plan.t0, plan.t1), (plan.y0, plan.y1)]
+    if plan.u0 is not None:
+        ranges.append((plan.u0, plan.u1))
+    if plan.psi0 is not None:
+        ranges.append((plan.psi0, plan.tail))
+    values = {end + i for a, b in ranges for i in range(a, b)}
+    return set(range(at, end)), values
+
+
+@pytest.mark.parametrize("name", ["psi+u (1, 3)", "lib+u (2, 4)", "lib (1, 2)", "psi (2, 6)"])
+def test_every_byte_of_a_batch_mutated_agrees_with_the_model(name: str) -> None:
+    """Each byte changed (three ways) in turn: the verdict, values and errors of the model;
+    a change to a fixed byte is never parsed by position, one to a value always is (when
+    it leaves the values finite: these stay so)."""
+    layout = LAYOUTS[name]
+    K = 5
+    n, m, p = layout.n, layout.m, layout.p
+    rng = np.random.default_rng(14)
+    values = rng.choice([0.25, -1.0, 1.5, -3.0], 8 * K * (1 + n + m + n * p))
+    t, rest = values[:K], values[K:]
+    y = rest[: K * n].reshape(K, n)
+    u = rest[K * n : K * (n + m)].reshape(K, m) if m else None
+    psi = None if layout.library else rest[K * (n + m) : K * (n + m + n * p)].reshape(K, n, p)
+    payload = encode(SampleBatch(seq=[126, 127, 128, 300, 70_000], t=t, y=y, u=u, psi=psi))
+    seq_bytes, value_bytes = _value_ranges(payload, layout)
+    assert isinstance(check_batch_payload(payload, layout), SampleBatch)
+    for at in range(len(payload)):
+        for change in (0x01, 0x10, 0x80):
+            changed = payload[:at] + bytes((payload[at] ^ change,)) + payload[at + 1 :]
+            verdict = check_batch_payload(changed, layout)
+            if at in value_bytes:
+                assert isinstance(verdict, SampleBatch)
+                assert canonical_batch(changed, layout), (at, change)
+            elif at not in seq_bytes:
+                assert not canonical_batch(changed, layout), (at, change)
+    for cut in range(len(payload)):
+        check_batch_payload(payload[:cut], layout)
+
+
+@st.composite
+def batch_cases(draw: st.DrawFn) -> tuple[bytes, SampleLayout, bool]:
+    """(payload, layout, whether it is the untouched encoding of a valid batch): a random
+    batch (random plant, K, seq widths, u / Ψ present or not) written as our encoder does,
+    then perhaps broken in one of many ways."""
+    layout = draw(st.sampled_from(BATCH_LAYOUTS))
+    K = draw(st.integers(1, 20) | st.integers(1, 300))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    seq = mixed_seq(K, rng, draw(st.none() | seqs))
+    t, y, u, psi = columns(layout, K, rng)
+    with_u = draw(st.booleans()) if not layout.inputs_required else draw(
+        st.sampled_from([True, True, True, False]))
+    with_psi = draw(st.booleans()) if layout.library else draw(
+        st.sampled_from([True, True, True, False]))
+    payload = encode(SampleBatch(seq=seq, t=t, y=y, u=u if with_u else None,
+                                 psi=psi if with_psi else None))
+    how = draw(st.sampled_from(["keep", "keep", "keep", "flip", "set", "cut", "append", "nan",
+                                "seq", "shuffle", "swap", "list"]))
+    if how == "flip":
+        at = draw(st.integers(0, len(payload) - 1))
+        payload = payload[:at] + bytes((payload[at] ^ (1 << draw(st.integers(0, 7))),)) + (
+            payload[at + 1 :])
+    elif how == "set":
+        at = draw(st.integers(0, len(payload) - 1))
+        value = draw(st.sampled_from([0x00, 0x7F, 0x80, 0xFF, 0xC0, 0xCC, 0xCF, 0xD0, 0xDC]))
+        payload = payload[:at] + bytes((value,)) + payload[at + 1 :]
+    elif how == "cut":
+        payload = payload[: draw(st.integers(0, len(payload) - 1))]
+    elif how == "append":
+        payload += draw(st.binary(min_size=1, max_size=9))
+    elif how == "nan":  # an all-ones exponent on a last byte of some value (of Ψ, often)
+        at = len(payload) - 1 - 8 * draw(st.integers(0, 8 * K - 1))
+        payload = payload[: at - 1] + b"\xf8\x7f" + payload[at + 1 :]
+    elif how in ("seq", "shuffle", "swap", "list"):
+        obj = msgpack.unpackb(payload)
+        if how == "seq" and K > 1:  # a seq repeated, or one out of order
+            i = draw(st.integers(1, K - 1))
+            obj["seq"][i] = obj["seq"][i - draw(st.integers(0, 1))] - draw(st.integers(0, 1))
+        elif how == "shuffle":
+            obj["seq"] = draw(st.permutations(obj["seq"]))
+        elif how == "swap":  # fields out of order: valid, not canonical
+            obj = dict(reversed(list(obj.items())))
+        elif how == "list":  # seq as an ext, or t as a msgpack list
+            if draw(st.booleans()):
+                obj["seq"] = ext(np.array(obj["seq"], dtype=np.float64))
+            else:
+                obj["t"] = t.tolist()
+        payload = msgpack.packb(obj)
+    return payload, layout, how == "keep"
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=batch_cases())
+def test_random_batches_and_their_mutations_agree_with_the_model(
+    case: tuple[bytes, SampleLayout, bool],
+) -> None:
+    payload, layout, untouched = case
+    verdict = check_batch_payload(payload, layout)
+    if untouched and isinstance(verdict, SampleBatch):
+        assert canonical_batch(payload, layout)
+    if canonical_batch(payload, layout):
+        assert isinstance(verdict, SampleBatch)
+
+
+def test_a_layout_keeps_a_bounded_number_of_batch_plans_and_still_pickles() -> None:
+    layout = SampleLayout.of(PlantSpec(library=LIB, dt=0.01))
+    for K in range(1, codec._BATCH_PLANS_SIZE + 40):
+        payload = batch_payload(list(range(K)), np.zeros(K), np.ones((K, 1)), None, None)
+        assert canonical_batch(payload, layout)
+        assert len(layout.canonical.plans.batches) <= codec._BATCH_PLANS_SIZE
+    again = pickle.loads(pickle.dumps(layout))
+    assert again == layout
+    assert hash(again) == hash(layout)
+    assert canonical_batch(payload, again)
+
+
+def test_anything_but_msgpack_bytes_takes_the_general_path() -> None:
+    class Bytes(bytes):
+        pass
+
+    layout = LAYOUTS["psi (2, 6)"]
+    batch = SampleBatch(seq=[1, 2], t=np.zeros(2), y=np.ones((2, 2)), psi=np.ones((2, 2, 6)))
+    payload = encode(batch)
+    others: list[Any] = [bytearray(payload), memoryview(payload), Bytes(payload)]
+    for data in others:
+        want = model_batch(data, layout.spec)
+        assert isinstance(want, SchemaError) == (type(data) is Bytes)  # a subclass: refused
+        assert not canonical_batch(data, layout)
+        for fast in (codec.decode_batch_fast, codec.decode_samples_fast):
+            assert_same_outcome(outcome(partial(fast, data, MSGPACK, layout)), want)
+    for encoding in ("zenoh/bytes", "application/msgpack;v1"):
+        assert_same_outcome(codec.decode_batch_fast(payload, encoding, layout), batch)
