@@ -302,9 +302,13 @@ class _Entry:
     epoch: int
     last_seq: int | None
     counters: dict[str, int]
-    bank: ObserverBank  # a copy, shared by the entries of one shape
+    source: ObserverBank | WyNDAObserver  # a bank copy (shared by a shape's entries) or a copy
     slot: int
     format: Format
+
+    def observer(self) -> WyNDAObserver:
+        source = self.source
+        return source.get(self.slot) if isinstance(source, ObserverBank) else source
 
 
 @dataclass(frozen=True, slots=True)
@@ -320,7 +324,7 @@ class Checkpoint:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [
             PlantRecord(e.plant_id, e.spec, e.epoch, e.last_seq, e.counters,
-                        e.bank.get(e.slot).snapshot(), e.format)
+                        e.observer().snapshot(), e.format)
             for e in self.entries
         ]
 
@@ -494,10 +498,18 @@ class Fleet:
 
     # --- persistence ------------------------------------------------------------------------
 
-    def checkpoint(self, *, dirty_only: bool = False) -> Checkpoint:
-        """A consistent copy of every plant (or of those changed since the last checkpoint),
-        cheap enough to take under the service's lock: banks are copied as arrays, and the
-        PlantRecords are built later, outside the lock, by `Checkpoint.records`."""
+    def checkpoint(self, *, dirty_only: bool = False, plant_ids: Sequence[str] | None = None
+                   ) -> Checkpoint:
+        """A consistent copy of every plant (or of those changed since the last checkpoint,
+        or of `plant_ids` only), cheap enough to take under the service's lock: banks are
+        copied as arrays (a few plants: just their observers), and the PlantRecords are built
+        later, outside the lock, by `Checkpoint.records`."""
+        if plant_ids is not None:
+            chosen = [self.get(plant_id) for plant_id in plant_ids]
+            for one in chosen:
+                self.dirty.discard(one.plant_id)
+                one.group.dirty[one.slot] = False
+            return Checkpoint([self._entry(one, one.group.bank.get(one.slot)) for one in chosen])
         if dirty_only:
             changed = set(self.dirty)
             for group in self.groups.values():
@@ -515,20 +527,24 @@ class Fleet:
             plant = self.plants.get(plant_id)
             if plant is None:
                 continue
-            group, slot = plant.group, plant.slot
+            group = plant.group
             bank = banks.get(id(group))
             if bank is None:
                 bank = banks[id(group)] = group.bank.copy()
-            counters = {
-                "samples_applied": int(group.applied[slot]),
-                "duplicates": int(group.duplicates[slot]),
-                "gaps": int(group.gaps[slot]),
-                "rejected": plant.rejected,
-                "awaiting_x0": int(group.awaiting_x0[slot]),
-            }
-            entries.append(_Entry(plant_id, plant.spec, plant.epoch, self.last_seq(plant),
-                                  counters, bank, slot, plant.format))
+            entries.append(self._entry(plant, bank))
         return Checkpoint(entries)
+
+    def _entry(self, plant: Plant, source: ObserverBank | WyNDAObserver) -> _Entry:
+        group, slot = plant.group, plant.slot
+        counters = {
+            "samples_applied": int(group.applied[slot]),
+            "duplicates": int(group.duplicates[slot]),
+            "gaps": int(group.gaps[slot]),
+            "rejected": plant.rejected,
+            "awaiting_x0": int(group.awaiting_x0[slot]),
+        }
+        return _Entry(plant.plant_id, plant.spec, plant.epoch, self.last_seq(plant), counters,
+                      source, slot, plant.format)
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""
