@@ -28,6 +28,7 @@ import collections
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -35,6 +36,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final
 
+import numpy as np
 import zenoh
 
 from schemas import codec, keys
@@ -54,6 +56,7 @@ from service._fleet import (
 )
 from service._settings import ServiceSettings, zenoh_config
 from service._store import PlantRecord, Store
+from service.engine import ObserverBank, WyNDAObserver
 
 __all__ = ["WyndaService", "serve"]
 
@@ -62,6 +65,7 @@ log = logging.getLogger("wynda.service")
 _PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
 _SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
 _STOP: Final = object()
+_WRITE_SLICE: Final = 256  # plants per SQLite transaction of a checkpoint
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
 
@@ -164,6 +168,7 @@ class WyndaService:
 
     def start(self) -> None:
         s = self.settings
+        _warm_up()
         self._store = Store.open(Path(s.data_dir))
         try:
             restored = self._restore(self._store.load())
@@ -359,8 +364,11 @@ class WyndaService:
                 return
             try:
                 if isinstance(job, Checkpoint):
-                    if len(job):
-                        store.save(job.records())
+                    # In slices, sleeping between them: serialising 10⁴ observers holds the
+                    # GIL for ~0.5 s, and the worker must not wait that long for it.
+                    for start in range(0, len(job), _WRITE_SLICE):
+                        store.save(job.slice(start, start + _WRITE_SLICE).records())
+                        time.sleep(0.002)
                 elif isinstance(job, str):
                     store.delete(job)
             except Exception:  # the writer must outlive a bad write; the next one retries
@@ -518,9 +526,23 @@ class WyndaService:
         self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
 
 
+def _warm_up() -> None:
+    """Load the compiled kernels now (from numba's cache; compiling on a first run), so that
+    the first sample is not delayed by it and memory figures start from a loaded process."""
+    bank = ObserverBank(1, 1, capacity=1)
+    slot = bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
+                                  np.zeros(1), np.zeros(1)))
+    bank.step_rounds([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)), [0, 1])
+    bank.step([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)))
+    bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
+
+
 def serve(settings: ServiceSettings) -> int:
     """Run a service until SIGINT or SIGTERM; 0 on a clean stop, 1 if it cannot start or a
     thread of it died."""
+    # A shorter GIL switch interval (default 5 ms): the worker hands the GIL over at every
+    # kernel call (they run without it) and should get it back within a millisecond.
+    sys.setswitchinterval(0.001)
     service = WyndaService(settings)
     try:
         service.start()

@@ -320,6 +320,9 @@ class Checkpoint:
     def __len__(self) -> int:
         return len(self.entries)
 
+    def slice(self, start: int, stop: int) -> Checkpoint:
+        return Checkpoint(self.entries[start:stop])
+
     def records(self) -> list[PlantRecord]:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [

@@ -446,13 +446,15 @@ class Store:
         packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
         saved_at = time.time()
         rows: list[_Row] = []
+        spec_texts: dict[int, str] = {}  # a fleet shares spec objects: encode each once
         for index, record in enumerate(records):
             if not isinstance(record, PlantRecord):
                 raise InvalidArgumentError(f"records[{index}]", "a PlantRecord",
                                            type(record).__name__)
             rows.append((
                 record.plant_id,
-                codec.encode(record.spec, "json").decode(),
+                spec_texts.get(id(record.spec)) or spec_texts.setdefault(
+                    id(record.spec), codec.encode(record.spec, "json").decode()),
                 record.epoch,
                 record.last_seq,
                 json.dumps(dict(record.counters), separators=(",", ":")),
