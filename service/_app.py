@@ -25,8 +25,10 @@ sample then shows the hole as a gap. The queue never blocks Zenoh's threads.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import queue
+import re
 import signal
 import sys
 import threading
@@ -141,11 +143,12 @@ class WyndaService:
         self._writes: queue.Queue[Any] = queue.Queue()
         self._full_checkpoint = False  # set by the writer when a save failed
         self._session: zenoh.Session | None = None
-        # One declared key expression per plant for its ParamUpdates: a put on an undeclared
-        # key costs a route computation per put (measured ≈ 3 ms with 10⁴ publishers on the
-        # router), a declared one ≈ 2–5 µs. Declared where the plant is created (a query
-        # thread or start-up), never on the hot path.
-        self._params_keys: dict[str, zenoh.KeyExpr] = {}
+        # What the service publishes (params, errors) goes out through `_outbound`. In router
+        # mode that is a client session connected to our own listener: a router session's put
+        # on a key nobody declared computes its route against every declaration it holds
+        # (measured ≈ 3 ms per put with 10⁴ device publishers connected), a client session's
+        # costs ≈ 5 µs — and declaring a key expression per plant instead costs ≈ 2 kB each.
+        self._outbound: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._store: Store | None = None
@@ -172,25 +175,34 @@ class WyndaService:
         self._store = Store.open(Path(s.data_dir))
         try:
             restored = self._restore(self._store.load())
-            self._session = zenoh.open(zenoh_config(s))
+            config = zenoh_config(s)
+            self._session = session = zenoh.open(config)
         except BaseException:
             self._store.close()
             raise
-        session = self._session
-        for plant_id in self.fleet.plants:
-            self._declare_params_key(plant_id)
-        self._zid = str(session.info.zid())
-        self._started = time.monotonic()
-        self._declared = [
-            session.declare_subscriber(keys.plant_wildcard(PlantTopic.SAMPLE),
-                                       self._on_sample),
-            session.declare_queryable(keys.plant_wildcard(PlantTopic.REGISTER),
-                                      self._on_register),
-            session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL), self._on_model),
-            session.declare_queryable(f"{keys.PREFIX}/plant/*/control/*", self._on_control),
-            session.declare_queryable(keys.stats_key(self._zid), self._on_stats),
-            session.liveliness().declare_token(keys.liveliness_key(self._zid)),
-        ]
+        try:
+            self._zid = str(session.info.zid())
+            self._started = time.monotonic()
+            self._declared = [
+                session.declare_subscriber(keys.plant_wildcard(PlantTopic.SAMPLE),
+                                           self._on_sample),
+                session.declare_queryable(keys.plant_wildcard(PlantTopic.REGISTER),
+                                          self._on_register),
+                session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL),
+                                          self._on_model),
+                session.declare_queryable(f"{keys.PREFIX}/plant/*/control/*",
+                                          self._on_control),
+                session.declare_queryable(keys.stats_key(self._zid), self._on_stats),
+            ]
+            self._outbound = _outbound_session(session, config, s.zenoh_mode)
+            # Announced last: once the token is visible, the service answers and publishes.
+            self._declared.append(
+                session.liveliness().declare_token(keys.liveliness_key(self._zid)))
+        except BaseException:
+            session.close()  # type: ignore[no-untyped-call]
+            self._session = None
+            self._store.close()
+            raise
         self._threads = [
             threading.Thread(target=self._work, name="wynda-worker", daemon=True),
             threading.Thread(target=self._write, name="wynda-writer", daemon=True),
@@ -205,16 +217,6 @@ class WyndaService:
     def running(self) -> bool:
         """Whether the service is started and its worker and writer threads are alive."""
         return self._session is not None and all(t.is_alive() for t in self._threads)
-
-    def _declare_params_key(self, plant_id: str) -> None:
-        if plant_id not in self._params_keys and self._session is not None:
-            self._params_keys[plant_id] = self._session.declare_keyexpr(
-                keys.plant_key(plant_id, PlantTopic.PARAMS))
-
-    def _forget_params_key(self, plant_id: str) -> None:
-        key = self._params_keys.pop(plant_id, None)
-        if key is not None and self._session is not None:
-            self._session.undeclare(key)
 
     def _restore(self, records: list[PlantRecord]) -> int:
         for record in records:
@@ -248,6 +250,9 @@ class WyndaService:
         for entity in self._declared[1:]:
             entity.undeclare()
         self._declared = []
+        if self._outbound is not session and self._outbound is not None:
+            self._outbound.close()  # type: ignore[no-untyped-call]
+        self._outbound = None
         session.close()  # type: ignore[no-untyped-call]
         assert self._store is not None
         self._store.close()
@@ -326,22 +331,20 @@ class WyndaService:
                 last_log = (now, c.received, c.applied)
 
     def _publish(self, result: IngestResult) -> None:
-        session = self._session
+        session = self._outbound
         if session is None:
             return
         out = result.out
-        params_keys = self._params_keys
         drop = zenoh.CongestionControl.DROP
         for plant_id, fmt, payload in out.params:
-            key = params_keys.get(plant_id)
-            session.put(key if key is not None else f"{_PLANT_PREFIX}{plant_id}/params",
-                        payload, encoding=_ENCODINGS[fmt], congestion_control=drop)
+            session.put(f"{_PLANT_PREFIX}{plant_id}/params", payload, encoding=_ENCODINGS[fmt],
+                        congestion_control=drop)
         for plant_id, fmt, report in out.errors:
             self._put_error(plant_id, report, fmt)
         self.counters.params += len(out.params)
 
     def _put_error(self, plant_id: str, report: ErrorReport, fmt: Format) -> None:
-        session = self._session
+        session = self._outbound
         if session is None:
             return
         try:
@@ -416,7 +419,6 @@ class WyndaService:
             self._refuse(query, report_for(exc, plant_id), fmt)
             return
         replace = (query.parameters.get("replace") or "").lower() in ("true", "1", "yes")
-        self._declare_params_key(plant_id)  # before the lock: it may take a millisecond
         refusal: ErrorReport | None = None
         with self._lock:
             try:
@@ -430,9 +432,6 @@ class WyndaService:
                 snapshot = self.fleet.model(plant_id)
                 if outcome.created:
                     self._writes.put(self.fleet.checkpoint(plant_ids=[plant_id]))
-            registered = plant_id in self.fleet
-        if not registered:
-            self._forget_params_key(plant_id)
         if refusal is not None:
             self._refuse(query, refusal, fmt)
             return
@@ -495,7 +494,6 @@ class WyndaService:
                 else:
                     epoch = self.fleet.unregister(plant_id).epoch
                     self._writes.put(plant_id)
-                    self._forget_params_key(plant_id)
             except UnknownPlantError as exc:
                 self._refuse(query, report_for(exc, plant_id, code="unknown_plant"), fmt)
                 return
@@ -524,6 +522,33 @@ class WyndaService:
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:
         self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
+
+
+def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
+                      ) -> zenoh.Session:
+    """The session the service publishes through: `session` itself unless it is a router with
+    a TCP listener, then a client session connected to that listener (see `WyndaService`)."""
+    if mode != "router":
+        return session
+    try:
+        endpoints = json.loads(config.get_json("listen/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return session
+    if isinstance(endpoints, dict):  # per-mode form: {"router": [...], ...}
+        endpoints = endpoints.get("router", [])
+    for endpoint in endpoints if isinstance(endpoints, list) else []:
+        match = re.fullmatch(r"tcp/(.+):(\d+)", str(endpoint))
+        if match is None or match.group(2) == "0":
+            continue
+        host = match.group(1)
+        if host in ("0.0.0.0", "[::]", "::"):
+            host = "127.0.0.1" if host == "0.0.0.0" else "[::1]"
+        client = zenoh.Config()
+        client.insert_json5("mode", '"client"')
+        client.insert_json5("connect/endpoints", json.dumps([f"tcp/{host}:{match.group(2)}"]))
+        client.insert_json5("scouting/multicast/enabled", "false")
+        return zenoh.open(client)
+    return session
 
 
 def _warm_up() -> None:
