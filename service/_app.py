@@ -451,14 +451,14 @@ class WyndaService:
         if keys.PLANT_ID_PATTERN.fullmatch(plant_id) is not None:
             with self._lock:
                 try:
-                    snapshot = self.fleet.model(plant_id)
+                    payload = self.fleet.model_payload(plant_id, fmt)
                 except UnknownPlantError as exc:
-                    snapshot = None
+                    payload = None
                     report = report_for(exc, plant_id, code="unknown_plant")
-            if snapshot is None:
+            if payload is None:
                 self._refuse(query, report, fmt)
             else:
-                self._answer(query, key, snapshot, fmt)
+                query.reply(key, payload, encoding=_ENCODINGS[fmt])
             return
         # A wildcard: one reply per registered plant whose model key matches.
         wanted = query.key_expr

@@ -177,6 +177,7 @@ class Plant:
     rejected: int = 0
     limiter: _TokenBucket | None = None
     format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
+    model_cache: tuple[tuple[object, ...], bytes] | None = None  # see Fleet.model_payload
 
     @property
     def library(self) -> CandidateLibrary | None:
@@ -498,6 +499,21 @@ class Fleet:
             unrecovered=int(group.gaps[slot]), rejected=plant.rejected,
             health=HealthSummary(ok=health.ok, problems=list(health.problems)[:64]),
         )
+
+    def model_payload(self, plant_id: str, fmt: Format) -> bytes:
+        """`model(plant_id)` encoded in `fmt`, cached until the plant changes: a dashboard
+        polling an idle plant costs a dictionary look-up, not a health check and an encode.
+        The cache key is everything a ModelSnapshot reports that can change."""
+        plant = self.get(plant_id)
+        group, slot = plant.group, plant.slot
+        key = (fmt, plant.epoch, int(group.applied[slot]), int(group.duplicates[slot]),
+               int(group.gaps[slot]), plant.rejected, int(group.last_seq[slot]))
+        cached = plant.model_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        payload = codec.encode(self.model(plant_id), fmt)
+        plant.model_cache = (key, payload)
+        return payload
 
     # --- persistence ------------------------------------------------------------------------
 

@@ -830,3 +830,29 @@ def test_library_plant_with_inputs_needs_u_and_takes_device_psi() -> None:
     fleet.ingest([s.sample(k, psi=k >= 6) for k in range(12)], now=0.0)
     assert_matches(fleet, "motor", offline(spec, traj.y, own)[0])
     assert raw(offline(spec, traj.y, Psi)[0].theta_hat) != raw(fleet.model("motor").theta)
+
+
+def test_model_payload_is_the_encoded_model_and_follows_every_change() -> None:
+    """The cached model reply equals encode(model) in both formats, before and after a
+    sample, a duplicate, a rejected sample and a reset (each must invalidate it)."""
+    spec = psi_spec()
+    s = device_stream("cache-1", seed=3)
+    fleet = fleet_with([s], spec)
+
+    def check() -> bytes:
+        for fmt in ("msgpack", "json"):
+            payload = fleet.model_payload("cache-1", fmt)  # type: ignore[arg-type]
+            assert payload == encode(fleet.model("cache-1"), fmt)  # type: ignore[arg-type]
+        return fleet.model_payload("cache-1", "msgpack")
+
+    seen = [check()]
+    assert fleet.model_payload("cache-1", "msgpack") is seen[0]  # served from the cache
+    fleet.ingest([s.sample(0)], now=0.0)
+    seen.append(check())
+    fleet.ingest([s.sample(0)], now=0.0)  # a duplicate: the counter changes
+    seen.append(check())
+    fleet.ingest([("cache-1", b"\xc1", MSGPACK_ENCODING)], now=0.0)  # rejected
+    seen.append(check())
+    fleet.reset("cache-1")
+    seen.append(check())
+    assert len(set(seen)) == len(seen)
