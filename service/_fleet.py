@@ -297,19 +297,53 @@ class _Rows:
 
 
 @dataclass(frozen=True, slots=True)
+class _GroupCopy:
+    """A shape group's bank and per-slot counters copied at one instant (memcpy only), or
+    the same for a single plant (slot 0)."""
+
+    bank: ObserverBank
+    last_seq: np.ndarray
+    applied: np.ndarray
+    duplicates: np.ndarray
+    gaps: np.ndarray
+    awaiting_x0: np.ndarray
+
+    @classmethod
+    def of(cls, group: _Group, slot: int | None = None) -> _GroupCopy:
+        if slot is None:
+            return cls(group.bank.copy(), group.last_seq.copy(), group.applied.copy(),
+                       group.duplicates.copy(), group.gaps.copy(), group.awaiting_x0.copy())
+        bank = ObserverBank(group.n, group.p, capacity=1)
+        bank.add(group.bank.get(slot))
+        rows = slice(slot, slot + 1)
+        return cls(bank, group.last_seq[rows].copy(), group.applied[rows].copy(),
+                   group.duplicates[rows].copy(), group.gaps[rows].copy(),
+                   group.awaiting_x0[rows].copy())
+
+
+@dataclass(frozen=True, slots=True)
 class _Entry:
     plant_id: str
     spec: PlantSpec
     epoch: int
-    last_seq: int | None
-    counters: dict[str, int]
-    source: ObserverBank | WyNDAObserver  # a bank copy (shared by a shape's entries) or a copy
-    slot: int
+    rejected: int
     format: Format
+    copy: _GroupCopy
+    slot: int
 
-    def observer(self) -> WyNDAObserver:
-        source = self.source
-        return source.get(self.slot) if isinstance(source, ObserverBank) else source
+    def record(self) -> PlantRecord:
+        c, slot = self.copy, self.slot
+        last_seq = int(c.last_seq[slot])
+        counters = {
+            "samples_applied": int(c.applied[slot]),
+            "duplicates": int(c.duplicates[slot]),
+            "gaps": int(c.gaps[slot]),
+            "rejected": self.rejected,
+            "awaiting_x0": int(c.awaiting_x0[slot]),
+        }
+        return PlantRecord(self.plant_id, self.spec, self.epoch,
+                           None if last_seq == _NO_SEQ else last_seq, counters,
+                           c.bank.get(slot).snapshot(), self.format)
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,11 +360,7 @@ class Checkpoint:
 
     def records(self) -> list[PlantRecord]:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
-        return [
-            PlantRecord(e.plant_id, e.spec, e.epoch, e.last_seq, e.counters,
-                        e.observer().snapshot(), e.format)
-            for e in self.entries
-        ]
+        return [entry.record() for entry in self.entries]
 
 
 class Fleet:
@@ -528,7 +558,9 @@ class Fleet:
             for one in chosen:
                 self.dirty.discard(one.plant_id)
                 one.group.dirty[one.slot] = False
-            return Checkpoint([self._entry(one, one.group.bank.get(one.slot)) for one in chosen])
+            return Checkpoint([_Entry(one.plant_id, one.spec, one.epoch, one.rejected,
+                                      one.format, _GroupCopy.of(one.group, one.slot), 0)
+                               for one in chosen])
         if dirty_only:
             changed = set(self.dirty)
             for group in self.groups.values():
@@ -540,30 +572,18 @@ class Fleet:
         self.dirty.clear()
         for group in self.groups.values():
             group.dirty[:] = False
-        banks: dict[int, ObserverBank] = {}
-        entries: list[_Entry] = []
+        copies: dict[int, _GroupCopy] = {}
+        entries = []
         for plant_id in ids:
             plant = self.plants.get(plant_id)
             if plant is None:
                 continue
-            group = plant.group
-            bank = banks.get(id(group))
-            if bank is None:
-                bank = banks[id(group)] = group.bank.copy()
-            entries.append(self._entry(plant, bank))
+            copy = copies.get(id(plant.group))
+            if copy is None:
+                copy = copies[id(plant.group)] = _GroupCopy.of(plant.group)
+            entries.append(_Entry(plant_id, plant.spec, plant.epoch, plant.rejected,
+                                  plant.format, copy, plant.slot))
         return Checkpoint(entries)
-
-    def _entry(self, plant: Plant, source: ObserverBank | WyNDAObserver) -> _Entry:
-        group, slot = plant.group, plant.slot
-        counters = {
-            "samples_applied": int(group.applied[slot]),
-            "duplicates": int(group.duplicates[slot]),
-            "gaps": int(group.gaps[slot]),
-            "rejected": plant.rejected,
-            "awaiting_x0": int(group.awaiting_x0[slot]),
-        }
-        return _Entry(plant.plant_id, plant.spec, plant.epoch, self.last_seq(plant), counters,
-                      source, slot, plant.format)
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""
