@@ -343,7 +343,7 @@ class _Entry:
         }
         return PlantRecord(self.plant_id, self.spec, self.epoch,
                            None if last_seq == _NO_SEQ else last_seq, counters,
-                           c.bank.get(slot).snapshot(), self.format)
+                           c.bank.snapshot(slot), self.format)
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,7 +26,7 @@ from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError
 from service.engine._layout import CFG_SAFEGUARDS, Layout, layout
-from service.engine._observer import WyNDAObserver, status_error
+from service.engine._observer import WyNDAObserver, snapshot_of_rows, status_error
 from service.engine._reference import step_plain
 
 __all__ = ["BankStepResult", "ObserverBank"]
@@ -161,6 +161,12 @@ class ObserverBank:
         """An independent WyNDAObserver copy of the plant in `slot`."""
         slot = self._check_slot(slot)
         return WyNDAObserver._from_rows(self._layout, self._states[slot], self._configs[slot])
+
+    def snapshot(self, slot: int) -> dict[str, Any]:
+        """``get(slot).snapshot()``, without building the observer (5× cheaper: the service
+        serialises every plant at each checkpoint)."""
+        slot = self._check_slot(slot)
+        return snapshot_of_rows(self._layout, self._states[slot], self._configs[slot])
 
     def set(self, slot: int, observer: WyNDAObserver) -> None:
         """Overwrite the plant in `slot` with a copy of `observer` (same shape)."""

@@ -19,6 +19,7 @@ estimated one sample at a time by the dual-gain recursion in `_kernel.py`. The c
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, cast
@@ -484,26 +485,7 @@ class WyNDAObserver:
         `from_snapshot(snapshot())` steps bit-identically to this observer. Arrays are numpy
         float64; nested lists of the same numbers restore identically too.
         """
-        lay, n, p = self._layout, self._n, self._p
-        return {
-            "format": SNAPSHOT_FORMAT,
-            "version": SNAPSHOT_VERSION,
-            "n_states": n,
-            "n_params": p,
-            "lambda_x": self.lambda_x,
-            "lambda_theta": self.lambda_theta,
-            "variant": self.variant,
-            "safeguards": self.safeguards,
-            "P_theta_trace_cap": self.P_theta_trace_cap,
-            "R_x": self.R_x,
-            "R_theta": self.R_theta,
-            "x_pred": self.x_pred,
-            "theta_hat": self.theta_hat,
-            "P_x": self.P_x,
-            "P_theta": self.P_theta,
-            "Gamma": self.Gamma,
-            "forgetting_credit": float(self._state[lay.s_credit]),
-        }
+        return snapshot_of_rows(self._layout, self._state, self._cfg)
 
     @classmethod
     def from_snapshot(cls, data: Mapping[str, Any]) -> WyNDAObserver:
@@ -578,6 +560,35 @@ _SNAPSHOT_KEYS = (
     "safeguards", "P_theta_trace_cap", "R_x", "R_theta", "x_pred", "theta_hat", "P_x",
     "P_theta", "Gamma", "forgetting_credit",
 )
+
+
+def snapshot_of_rows(lay: Layout, state: np.ndarray, cfg: np.ndarray) -> dict[str, Any]:
+    """`WyNDAObserver.snapshot()` of the plant stored in rows (`state`, `cfg`): shared by the
+    observer and by `ObserverBank.snapshot`, which need not build an observer first."""
+    n, p = lay.n, lay.p
+
+    def block(row: np.ndarray, start: int, shape: tuple[int, ...]) -> np.ndarray:
+        return row[start : start + math.prod(shape)].reshape(shape).copy()
+
+    return {
+        "format": SNAPSHOT_FORMAT,
+        "version": SNAPSHOT_VERSION,
+        "n_states": n,
+        "n_params": p,
+        "lambda_x": float(cfg[CFG_LAMBDA_X]),
+        "lambda_theta": float(cfg[CFG_LAMBDA_THETA]),
+        "variant": "matlab" if cfg[CFG_VARIANT] == VARIANT_MATLAB else "paper",
+        "safeguards": bool(cfg[CFG_SAFEGUARDS]),
+        "P_theta_trace_cap": float(cfg[CFG_TRACE_CAP]),
+        "R_x": block(cfg, lay.c_R_x, (n, n)),
+        "R_theta": block(cfg, lay.c_R_theta, (n, n)),
+        "x_pred": block(state, lay.s_x_prior, (n,)),
+        "theta_hat": block(state, lay.s_theta, (p,)),
+        "P_x": block(state, lay.s_P_x, (n, n)),
+        "P_theta": block(state, lay.s_P_theta, (p, p)),
+        "Gamma": block(state, lay.s_Gamma, (n, p)),
+        "forgetting_credit": float(state[lay.s_credit]),
+    }
 
 
 def status_error(
