@@ -310,3 +310,27 @@ def test_copy_is_equal_and_independent() -> None:
     assert extra not in bank
     bank.remove(slots[0])
     assert slots[0] in twin
+
+
+def test_snapshot_of_a_slot_equals_the_observers_snapshot() -> None:
+    """`bank.snapshot(slot)` is `bank.get(slot).snapshot()`: same keys, types and bits, and
+    it restores to an observer that steps bit-identically."""
+    bank, _, slots = twin_banks(5, plain=(2,))
+    rows, Y, Psi, bounds = rounds_data(slots, [5], seed=11)
+    bank.step_rounds(rows, Y, Psi, bounds)
+    for slot in slots:
+        direct, via = bank.snapshot(slot), bank.get(slot).snapshot()
+        assert direct.keys() == via.keys()
+        for key, value in via.items():
+            if isinstance(value, np.ndarray):
+                assert raw(direct[key]) == raw(value), key
+            else:
+                assert type(direct[key]) is type(value)
+                assert direct[key] == value, key
+        restored = WyNDAObserver.from_snapshot(direct)
+        original = bank.get(slot)
+        y, psi = Y[0], Psi[0]
+        np.testing.assert_array_equal(restored.step(y, psi).theta_hat,
+                                      original.step(y, psi).theta_hat)
+    with pytest.raises(InvalidArgumentError):
+        bank.snapshot(10_000)
