@@ -1,0 +1,699 @@
+"""Service benchmark: the running wynda service against raw Zenoh, side by side in one run.
+
+    .venv/bin/python bench/service.py            # full: 10,000 plants, a few minutes
+    .venv/bin/python bench/service.py --quick    # smoke run: 2,000 plants, smaller N, < 60 s
+
+Every party is its own process (``subprocess.Popen``): the service is ``python -m wynda serve``
+(a Zenoh router; default settings apart from ``--listen`` and ``--data-dir``), and the raw
+baselines, the devices (publisher), the ParamUpdate subscriber and the getter are roles of
+``bench/_service_roles.py``. All traffic is on 127.0.0.1, ports are picked by binding port 0,
+data dirs are temporary, every process is stopped by its PID at the end (also on errors), and
+every wait is bounded. This process only orchestrates: it registers the plants, polls the
+service's stats queryable and collects the children's reports.
+
+Device modes. The target scenario has the devices use *declared* publishers (one per plant
+key, BLOCK). With zenoh 1.10, while clients hold thousands of declared publishers, the router
+routes a message on a key nobody declared in time proportional to the number of plants (≈ 3 ms
+per message at 10,000): the service's ParamUpdates travel that way, so in this mode they are
+delivered far slower than published (and, sent with DROP, mostly dropped). The ingest, latency
+and batch measurements are therefore also run with devices that call ``session.put`` (BLOCK)
+without declaring publishers, which separates the service's own capacity from this Zenoh cost.
+Each mode has its own raw baseline with the same publisher program. The session.put mode runs
+first; the declared mode runs last, with smaller N.
+
+What is measured, per device mode:
+
+1. Raw baseline: a raw zenoh-python router process with one wildcard subscriber on
+   ``wynda/@v1/plant/*/sample`` whose callback only counts, and the publisher process putting
+   N single messages round-robin over the plant keys. The payloads are the very Sample bytes
+   of (2). Rate = (N - 1) / (last - first arrival), stamped in the subscriber.
+2. Service ingest of single Samples over the registered (2, 6) plants (Ψ sent by the device):
+   N canonical Sample payloads, pre-encoded before timing, seq increasing per plant,
+   round-robin. This process polls ``samples_applied`` at a fixed cadence (20 ms; 100 ms with
+   declared publishers, whose queries cost the router more) and fits the steady slope: a
+   least-squares line through the first poll of each new counter value between 10 % and 90 %
+   of N (the counter moves in micro-batch steps). With fewer than 4 such points it uses the
+   end-to-end rate N / (t_all_applied - t_first_sent), which is printed in any case.
+   queue_dropped and samples_rejected must stay 0.
+3. SampleBatches of 100 samples to 1,000 of the plants: samples applied per second,
+   end-to-end (a batch run is only a few micro-batches, too few steps for a slope).
+4. Latency: the publisher paces single Samples at half the rate of (2) round-robin over all
+   plants, with ``t = time.time()`` at send; a subscriber process on ``…/plant/*/params``
+   records time.time() - update.t for every ParamUpdate (default schedule: every 10th sample,
+   at most 20 Hz per plant). p50 / p99 / max. Before the phase, plant i gets i % 10 untimed
+   extra samples, so that the plants' publish schedules are staggered as in a fleet whose
+   devices did not all start together (otherwise every plant's 10th sample falls in the same
+   round and all ParamUpdates come in one burst).
+
+Independent of the mode (measured with no device connected):
+
+5. Model get: p50 round trip of sequential ``get(…/plant/<id>/model)`` against the service vs
+   a raw queryable process replying a payload of the same bytes (a real ModelSnapshot), from
+   one getter process with a client session to each, in alternating blocks after a warm-up.
+6. Memory: the service's VmRSS (/proc/<pid>/status) with 0 plants, after 1 plant and one
+   sample (which loads the numba kernels), and after all plants with one sample each — read
+   every 0.5 s for 12 s (more than the default 10 s snapshot interval, so the checkpoint that
+   serialises every newly dirty plant has run) and taken at the end. Bytes per plant =
+   (RSS_all - RSS_0) / plants, the target's definition; the figure without the one-time
+   kernel load, (RSS_all - RSS_1) / (plants - 1), is printed too.
+
+Registration (gets on ``…/register``, 32 in flight, before any device connects) is timed for
+information, and the service's log is scanned for warnings and errors.
+
+Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 20,000 single samples, 3 / 1 runs
+with session.put devices and one run of N/2 with declared publishers; batches: 1,000 plants x
+20 / 4 batches x 100 samples, 2 / 1 runs (declared: 2 batches per plant, one run); latency
+phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs.
+
+Reading the output: one line per run as it happens, then the table with pass/FAIL against the
+targets. INCOMPLETE means that not all samples were applied within the run's time bound; its
+rate is what was applied by then. The latency lines also give the worst latency of each 0.5 s
+of the phase, which shows whether a tail comes from one stall (e.g. a checkpoint) or from
+everywhere. Exit status: 0 all targets met, 2 some missed, 1 the benchmark itself failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import signal
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np
+import zenoh
+from _service_common import (
+    DT,
+    ENCODING,
+    N_PARAMS,
+    N_STATES,
+    SEQ0,
+    SampleFactory,
+    plant_id,
+    sample_key,
+)
+from _service_procs import BenchError, Child, ServiceProcess, endpoint
+
+from schemas import codec, keys
+from schemas.messages import ModelSnapshot, PlantSpec
+
+TARGETS: Final = {"ratio": 0.5, "batch": 1_000_000.0, "p99_ms": 10.0, "get_ratio": 2.0,
+                  "bytes_per_plant": 3000.0}
+K_BATCH: Final = 100
+
+
+# --- measurements ---------------------------------------------------------------------------
+
+
+@dataclass
+class Ingest:
+    """One timed ingest run against the service."""
+
+    n: int
+    rate: float
+    method: str  # "slope" or "end-to-end"
+    e2e: float
+    pub_rate: float
+    complete: bool
+    dropped: int
+    rejected: int
+    duplicates: int
+    gaps: int
+    max_depth: int
+    drain_s: float
+    params: int
+
+
+def register(svc: ServiceProcess, lo: int, hi: int, window: int = 32,
+             timeout: float = 20.0) -> tuple[float, int, list[str]]:
+    """Register plants [lo, hi) with `window` gets in flight: (seconds, failures, examples)."""
+    assert svc.session is not None
+    session = svc.session
+    spec = codec.encode(PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT))
+    pending: list[tuple[int, Any]] = []
+    failures: list[str] = []
+
+    def collect() -> None:
+        index, replies = pending.pop(0)
+        got = list(replies)
+        ok = [r.ok for r in got if r.ok is not None]
+        if len(ok) != 1:
+            errors = [r.err.payload.to_bytes()[:200] for r in got if r.err is not None]
+            failures.append(f"{plant_id(index)}: {len(ok)} ok replies, errors {errors}")
+        elif index == lo:  # the reply is the plant's ModelSnapshot
+            codec.decode(ok[0].payload.to_bytes(), ENCODING, ModelSnapshot)
+
+    started = time.monotonic()
+    for i in range(lo, hi):
+        pending.append((i, session.get(keys.plant_key(plant_id(i), "register"), payload=spec,
+                                       encoding=ENCODING, timeout=timeout)))
+        if len(pending) >= window:
+            collect()
+    while pending:
+        collect()
+    return time.monotonic() - started, len(failures), failures[:3]
+
+
+def _steady_rate(t: np.ndarray, a: np.ndarray, n: int) -> float | None:
+    """Slope through the first poll of each new counter value in [0.1 n, 0.9 n]."""
+    new = np.ones(a.shape[0], dtype=bool)
+    new[1:] = a[1:] != a[:-1]
+    pick = new & (a >= 0.1 * n) & (a <= 0.9 * n)
+    if pick.sum() < 4:
+        return None
+    return float(np.polyfit(t[pick], a[pick], 1)[0])
+
+
+def ingest(svc: ServiceProcess, pub: Child, job: dict[str, Any], samples: int,
+           timeout: float, poll_s: float, slope: bool = True) -> Ingest:
+    """Run one publisher job and follow samples_applied until all `samples` are applied (or
+    `timeout`, or 5 s without progress after the last put)."""
+    pub.send(**job)
+    pub.wait("prepared", 300.0)
+    before = svc.stats()
+    target = before.samples_applied + samples
+    pub.send(cmd="go")
+    polls: list[tuple[float, int]] = []
+    done: dict[str, Any] | None = None
+    max_depth = 0
+    started = time.monotonic()
+    deadline = started + timeout
+    last_change, last_applied = started, before.samples_applied
+    tick = started
+    while True:
+        st = svc.stats()
+        now = time.monotonic()
+        polls.append((now, st.samples_applied - before.samples_applied))
+        max_depth = max(max_depth, st.queue_depth)
+        if done is None:
+            done = pub.poll("done")
+        if st.samples_applied >= target or now > deadline:
+            break
+        if st.samples_applied != last_applied:
+            last_change, last_applied = now, st.samples_applied
+        elif done is not None and st.queue_depth == 0 and now - last_change > 5.0:
+            break  # everything is sent, the queue is empty and nothing moves: lost samples
+        tick = max(tick + poll_s, time.monotonic() - poll_s)
+        time.sleep(max(0.0, tick - time.monotonic()))
+    if done is None:
+        done = pub.wait("done", max(10.0, deadline - time.monotonic()))
+    after = svc.stats()
+    t = np.array([p[0] for p in polls])
+    a = np.array([p[1] for p in polls], dtype=np.float64)
+    complete = after.samples_applied >= target
+    first_sent = float(done["first"])
+    if complete:
+        t_all = float(t[a >= samples][0]) if (a >= samples).any() else time.monotonic()
+        e2e = samples / (t_all - first_sent)
+    else:  # what was applied by the deadline
+        t_all = float("nan")
+        e2e = float(a[-1]) / (float(t[-1]) - first_sent)
+    steady = _steady_rate(t, a, samples) if slope else None
+    return Ingest(
+        n=samples, rate=steady if steady is not None else e2e,
+        method="slope" if steady is not None else "end-to-end", e2e=e2e,
+        pub_rate=float(done["rate"]), complete=complete,
+        dropped=after.queue_dropped - before.queue_dropped,
+        rejected=after.samples_rejected - before.samples_rejected,
+        duplicates=after.duplicates - before.duplicates, gaps=after.gaps - before.gaps,
+        max_depth=max_depth, drain_s=t_all - float(done["last"]),
+        params=after.params_published - before.params_published,
+    )
+
+
+def raw_baseline(pub: Child, sub: Child, n: int, seq: np.ndarray) -> dict[str, Any]:
+    """One raw pub->sub run of n messages, per_plant each (seq as in the service runs)."""
+    P = seq.shape[0]
+    sub.send(cmd="expect", n=n, timeout=120.0)
+    sub.wait("armed", 10.0)
+    pub.send(cmd="single", lo=0, seq=seq.tolist(), per_plant=n // P)
+    pub.wait("prepared", 120.0)
+    pub.send(cmd="go")
+    done = pub.wait("done", 150.0)
+    result = sub.wait("result", 150.0)
+    return {"rate": float(result["rate"]), "count": int(result["count"]),
+            "pub_rate": float(done["rate"])}
+
+
+@dataclass
+class Latency:
+    asked: float
+    sent_rate: float
+    seconds: float
+    backlog: int
+    summary: dict[str, Any]
+    published: int
+    dropped: int
+    rejected: int
+    gaps: int
+    settled: bool
+
+
+@dataclass
+class Mode:
+    """The results of one device mode."""
+
+    name: str
+    raw: list[float] = field(default_factory=list)
+    singles: list[Ingest] = field(default_factory=list)
+    batches: list[Ingest] = field(default_factory=list)
+    latency: Latency | None = None
+    declare_s: float = 0.0
+
+    @property
+    def raw_rate(self) -> float:
+        return statistics.median(self.raw)
+
+    @property
+    def single_rate(self) -> float:
+        return statistics.median(s.rate for s in self.singles)
+
+    @property
+    def batch_rate(self) -> float:
+        return statistics.median(b.rate for b in self.batches)
+
+
+# --- report ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Report:
+    rows: list[tuple[str, str, str, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def row(self, metric: str, measured: str, target: str = "", ok: bool | None = None) -> None:
+        verdict = "" if ok is None else ("pass" if ok else "FAIL")
+        self.rows.append((metric, measured, target, verdict))
+
+    def section(self, title: str) -> None:
+        self.rows.append((f"[{title}]", "", "", ""))
+
+    def print(self) -> None:
+        if not self.rows:
+            print("no results")
+            return
+        header = ("metric", "measured", "target", "")
+        widths = [max(len(r[i]) for r in [header, *self.rows]) for i in range(4)]
+        print()
+        print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)).rstrip())
+        print("  ".join("-" * w for w in widths))
+        for r in self.rows:
+            print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        for note in self.notes:
+            print(f"note: {note}")
+
+
+def _k(x: float) -> str:
+    return "n/a" if x != x else f"{x:,.0f}"
+
+
+def _spread(values: Sequence[float], unit: str = "/s") -> str:
+    if len(values) == 1:
+        return f"{_k(values[0])}{unit}"
+    return f"{_k(statistics.median(values))}{unit} ({_k(min(values))}-{_k(max(values))})"
+
+
+def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
+    methods = sorted({s.method for s in mode.singles})
+    report.section(mode.name + (" — the target scenario" if spec else " — diagnostic"))
+    report.row("raw pub->sub, single msgs", _spread(mode.raw))
+    report.row(f"service applied, single ({'/'.join(methods)})",
+               _spread([s.rate for s in mode.singles])
+               + ("" if all(s.complete for s in mode.singles) else " INCOMPLETE"))
+    ratio = mode.single_rate / mode.raw_rate
+    report.row("  ratio service/raw", f"{ratio:.2f}", f">= {TARGETS['ratio']}",
+               ratio >= TARGETS["ratio"])
+    dropped = sum(s.dropped for s in mode.singles)
+    rejected = sum(s.rejected for s in mode.singles)
+    report.row("  queue_dropped / samples_rejected", f"{dropped} / {rejected}", "0 / 0",
+               dropped == 0 and rejected == 0)
+    report.row("service applied, batches of 100 (end-to-end)",
+               _spread([b.rate for b in mode.batches], " samples/s")
+               + ("" if all(b.complete for b in mode.batches) else " INCOMPLETE"),
+               f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"])
+    lat = mode.latency
+    if lat is not None and "p99" in lat.summary:
+        s = lat.summary
+        report.row(f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s",
+                   f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, max {s['max']:.1f} ms",
+                   f"p99 <= {TARGETS['p99_ms']:g} ms", s["p99"] <= TARGETS["p99_ms"])
+    else:
+        report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
+
+
+def log_findings(path: Path) -> list[str]:
+    """Warning/error lines and tracebacks of the service log, shortened."""
+    return [line[:220] for line in path.read_text(errors="replace").splitlines()
+            if any(w in line for w in (" WARNING ", " ERROR ", " CRITICAL ", "Traceback"))]
+
+
+# --- the run --------------------------------------------------------------------------------
+
+
+class Bench:
+    """The state of one run: its processes, the plants' next seq, the settings."""
+
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        self.args = args
+        self.P: int = args.plants
+        self.work = work
+        self.logs = work / "logs"
+        self.logs.mkdir()
+        self.children: list[Child] = []
+        self.services: list[ServiceProcess] = []
+        self.next_seq = np.full(self.P, SEQ0, dtype=np.int64)
+        self.per_plant = max(1, args.n // self.P)
+        self.n_single = self.per_plant * self.P
+
+    def child(self, name: str, *args: str) -> Child:
+        child = Child(name, list(args), self.logs)
+        self.children.append(child)
+        return child
+
+    def pub(self, name: str, ep: str, undeclared: bool) -> tuple[Child, dict[str, Any]]:
+        extra = ["--undeclared"] if undeclared else []
+        pub = self.child(name, "pub", "--connect", ep, "--plants", str(self.P), *extra)
+        return pub, pub.wait("ready", 300.0)
+
+    def stop_all(self) -> None:
+        for child in self.children:
+            child.stop()
+        for svc in self.services:
+            svc.stop()
+
+    # --- phases -----------------------------------------------------------------------------
+
+    def raw_mode(self, mode: Mode, undeclared: bool) -> None:
+        ep = endpoint()
+        sub = self.child(f"raw-sub-{mode.name.split()[0]}", "raw-sub", "--listen", ep)
+        sub.wait("ready", 60.0)
+        pub, ready = self.pub(f"raw-pub-{mode.name.split()[0]}", ep, undeclared)
+        runs = [raw_baseline(pub, sub, self.n_single, self.next_seq)
+                for _ in range(self.args.repeats)]
+        pub.stop()
+        sub.stop()
+        mode.raw = [r["rate"] for r in runs]
+        lost = [self.n_single - r["count"] for r in runs]
+        print(f"raw pub->sub, {mode.name}: {_spread(mode.raw)}, publisher "
+              f"{_k(statistics.median(r['pub_rate'] for r in runs))}/s, "
+              f"{ready['size']} B payloads, lost {lost}; publisher setup "
+              f"{ready['declare_s']:.1f} s", flush=True)
+
+    def single(self, svc: ServiceProcess, pub: Child, mode: Mode, runs: int, per_plant: int,
+               poll_s: float) -> None:
+        for _ in range(runs):
+            s = ingest(svc, pub, {"cmd": "single", "lo": 0, "seq": self.next_seq.tolist(),
+                                  "per_plant": per_plant}, per_plant * self.P,
+                       self.args.run_timeout, poll_s)
+            self.next_seq += per_plant
+            mode.singles.append(s)
+            print(f"service single, {mode.name}: {_k(s.rate)}/s ({s.method}), end-to-end "
+                  f"{_k(s.e2e)}/s{'' if s.complete else ' INCOMPLETE'}, publisher "
+                  f"{_k(s.pub_rate)}/s, queue max {s.max_depth:,}, drained {s.drain_s:.2f} s "
+                  f"after the last put, {s.params:,} ParamUpdates; dropped {s.dropped}, "
+                  f"rejected {s.rejected}, dup {s.duplicates}, gaps {s.gaps}", flush=True)
+            if not svc.settle(self.args.run_timeout):
+                print("  the service did not settle", flush=True)
+
+    def batches(self, svc: ServiceProcess, pub: Child, mode: Mode, runs: int, batches: int,
+                poll_s: float) -> None:
+        bp = self.args.batch_plants
+        for _ in range(runs):
+            b = ingest(svc, pub, {"cmd": "batch", "lo": 0, "seq": self.next_seq[:bp].tolist(),
+                                  "K": K_BATCH, "batches": batches},
+                       bp * batches * K_BATCH, self.args.run_timeout, poll_s, slope=False)
+            self.next_seq[:bp] += batches * K_BATCH
+            mode.batches.append(b)
+            print(f"service batches, {mode.name}: {_k(b.rate)} samples/s end-to-end"
+                  f"{'' if b.complete else ' INCOMPLETE'} ({bp:,} plants x {batches} x "
+                  f"{K_BATCH}), publisher {_k(b.pub_rate)} batches/s, {b.params:,} "
+                  f"ParamUpdates; dropped {b.dropped} messages, rejected {b.rejected}, "
+                  f"gaps {b.gaps}", flush=True)
+            svc.settle(self.args.run_timeout)
+
+    def latency(self, svc: ServiceProcess, pub: Child, params: Child, mode: Mode) -> None:
+        P = self.P
+        rate = 0.5 * mode.single_rate
+        total = max(1_000, int(rate * self.args.latency_s))
+        seconds = total / rate
+        # Stagger the publish schedules: every plant has had the same number of samples, so
+        # all would reach their 10th sample in the same round, and a fleet whose devices
+        # started at different times does not look like that. Plant i gets i % 10 more
+        # samples (untimed), which spreads the ParamUpdates evenly over the phase.
+        every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
+        stagger = ingest(svc, pub, {"cmd": "single", "lo": 0, "seq": self.next_seq.tolist(),
+                                    "per_plant": 0, "stagger": every},
+                         sum(i % every for i in range(P)), self.args.run_timeout, 0.1)
+        self.next_seq += np.arange(P) % every
+        if not (stagger.complete and svc.settle(self.args.run_timeout)):
+            print("  the stagger samples did not settle", flush=True)
+        params.send(cmd="clear")
+        params.wait("cleared", 10.0)
+        seq = self.next_seq.copy()
+        pub.send(cmd="paced", lo=0, seq=seq.tolist(), rate=rate, total=total,
+                 limit_s=2 * seconds + 10)
+        pub.wait("prepared", 30.0)
+        before = svc.stats()
+        since = time.time()
+        pub.send(cmd="go")
+        paced = pub.wait("done", 2 * seconds + 40)
+        sent = int(paced["n"])
+        self.next_seq += sent // P
+        self.next_seq[: sent % P] += 1
+        svc.wait_applied(before.samples_applied + sent, self.args.run_timeout)
+        settled = svc.settle(self.args.run_timeout)
+        time.sleep(0.5)  # the last ParamUpdates in flight
+        after = svc.stats()
+        params.send(cmd="report", since=since)
+        summary = params.wait("report", 120.0)
+        mode.latency = lat = Latency(
+            asked=rate, sent_rate=float(paced["rate"]),
+            seconds=float(paced["last"]) - float(paced["first"]),
+            backlog=int(paced["max_backlog"]), summary=summary,
+            published=after.params_published - before.params_published,
+            dropped=after.queue_dropped - before.queue_dropped,
+            rejected=after.samples_rejected - before.samples_rejected,
+            gaps=after.gaps - before.gaps, settled=settled)
+        s = lat.summary
+        figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
+                   f"p99.9 {s['p99.9']:.2f} ms, max {s['max']:.1f} ms; ") if "p99" in s else ""
+        print(f"latency, {mode.name}: {figures}paced {_k(lat.sent_rate)}/s for "
+              f"{lat.seconds:.1f} s (asked {_k(rate)}/s, max publisher backlog {lat.backlog}), "
+              f"{s['used']:,} ParamUpdates of this phase received (+{s['earlier']} older) of "
+              f"{lat.published:,} published; dropped "
+              f"{lat.dropped}, rejected {lat.rejected}, gaps {lat.gaps}"
+              f"{'' if settled else ', the service did not settle'}", flush=True)
+        if "worst_by_half_s" in s:
+            print(f"  worst latency per 0.5 s of the phase, ms: {s['worst_by_half_s']}",
+                  flush=True)
+
+    def model_gets(self, svc: ServiceProcess) -> tuple[float, float, dict[str, Any]]:
+        assert svc.session is not None
+        replies = list(svc.session.get(keys.plant_key(plant_id(0), "model"), timeout=5.0))
+        ok = [r.ok for r in replies if r.ok is not None]
+        if not ok:
+            raise BenchError("service: no model reply")
+        payload_file = self.work / "model.bin"
+        payload_file.write_bytes(ok[0].payload.to_bytes())
+        q_ep = endpoint()
+        rawq = self.child("raw-queryable", "raw-queryable", "--listen", q_ep, "--payload-file",
+                          str(payload_file))
+        rawq.wait("ready", 60.0)
+        getter = self.child("getter", "getter", "--service", svc.endpoint, "--raw", q_ep)
+        getter.wait("ready", 60.0)
+        getter.send(cmd="run", plants=list(range(0, self.P, max(1, self.P // 200))),
+                    warmup=self.args.warmup, blocks=self.args.blocks, per_block=50)
+        gets = getter.wait("result", 300.0)
+        getter.stop()
+        rawq.stop()
+        rtt_s = np.asarray(gets["rtt_us"]["service"])
+        rtt_r = np.asarray(gets["rtt_us"]["raw"])
+        if rtt_s.size == 0 or rtt_r.size == 0:
+            raise BenchError(f"model gets failed: {gets['failed']}")
+        p50_s, p50_r = float(np.median(rtt_s)), float(np.median(rtt_r))
+        print(f"model get: service p50 {p50_s:.0f} µs p99 {np.percentile(rtt_s, 99):.0f} µs, "
+              f"raw p50 {p50_r:.0f} µs p99 {np.percentile(rtt_r, 99):.0f} µs ({rtt_s.size} + "
+              f"{rtt_r.size} gets, {gets['size']['service']} / {gets['size']['raw']} B, "
+              f"failed {gets['failed']})", flush=True)
+        return p50_s, p50_r, gets
+
+    def run(self, report: Report) -> None:
+        args, P = self.args, self.P
+        print(f"wynda service benchmark{' (quick)' if args.quick else ''}: {P:,} plants of "
+              f"({N_STATES}, {N_PARAMS}), N = {self.n_single:,} single samples x "
+              f"{args.repeats}, batches {args.batch_plants:,} plants x {args.batches} x "
+              f"{K_BATCH}; Python {platform.python_version()}, {os.cpu_count()} CPUs; "
+              f"logs in {self.logs}", flush=True)
+        declared = Mode("declared publishers")
+        undeclared = Mode("session.put devices")
+
+        # 1. raw baselines
+        self.raw_mode(declared, undeclared=False)
+        self.raw_mode(undeclared, undeclared=True)
+
+        # 6. memory, while the service is fresh; registration before any device connects
+        svc = ServiceProcess(endpoint(), self.work / "data", self.logs)
+        self.services.append(svc)
+        svc.start()
+        assert svc.session is not None
+        time.sleep(1.0)
+        rss0 = svc.rss()
+        register(svc, 0, 1)
+        svc.session.put(sample_key(0), SampleFactory(1).payload(0, SEQ0, SEQ0 * DT),
+                        encoding=ENCODING)
+        self.next_seq[0] += 1
+        first = time.monotonic()
+        svc.wait_applied(1, 120.0)
+        first_s = time.monotonic() - first
+        time.sleep(0.5)
+        rss1 = svc.rss()
+        elapsed, failed, why = register(svc, 1, P)
+        reg_rate = (P - 1) / elapsed
+        print(f"registration: {P - 1:,} plants in {elapsed:.1f} s ({_k(reg_rate)}/s), "
+              f"{failed} failed {why}; first sample applied after {first_s:.2f} s", flush=True)
+        pub, _ = self.pub("pub-put", svc.endpoint, undeclared=True)
+        one_each = ingest(svc, pub, {"cmd": "single", "lo": 1,
+                                     "seq": self.next_seq[1:].tolist(), "per_plant": 1},
+                          P - 1, args.run_timeout, 0.02)
+        self.next_seq[1:] += 1
+        svc.settle(30.0)
+        # Every plant is dirty now: the next periodic checkpoint serialises all of them. Read
+        # RSS through one snapshot interval and use the last value, after that checkpoint.
+        rss_seen = []
+        until = time.monotonic() + args.rss_window_s
+        while time.monotonic() < until:
+            time.sleep(0.5)
+            rss_seen.append(svc.rss())
+        st = svc.stats()
+        rss2 = rss_seen[-1]
+        if st.plants != P or st.samples_applied != P:
+            report.notes.append(f"memory phase: {st.plants} plants, {st.samples_applied} "
+                                f"applied (expected {P} each)")
+        per_plant = (rss2 - rss0) / P
+        per_plant_warm = (rss2 - rss1) / (P - 1)
+        print(f"memory: RSS {rss0 / 2**20:.1f} MiB at 0 plants, {rss1 / 2**20:.1f} MiB after "
+              f"1 plant + 1 sample, {rss2 / 2**20:.1f} MiB at {P:,} plants + 1 sample each "
+              f"(range {min(rss_seen) / 2**20:.1f}-{max(rss_seen) / 2**20:.1f} MiB over "
+              f"{args.rss_window_s:g} s; that ingest: {_k(one_each.e2e)}/s end-to-end)",
+              flush=True)
+
+        # 2-4 with session.put devices (the service's own capacity)
+        params = self.child("params-sub", "params-sub", "--connect", svc.endpoint)
+        params.wait("ready", 60.0)
+        self.single(svc, pub, undeclared, args.repeats, self.per_plant, 0.02)
+        self.latency(svc, pub, params, undeclared)
+        self.batches(svc, pub, undeclared, max(1, args.repeats - 1), args.batches, 0.02)
+        pub.stop()
+
+        # 5. model gets with no device connected
+        p50_s, p50_r, _ = self.model_gets(svc)
+
+        # 2-4 with declared publishers (the target scenario)
+        pub, ready = self.pub("pub-declared", svc.endpoint, undeclared=False)
+        declared.declare_s = float(ready["declare_s"])
+        print(f"declared {P:,} publishers on the service in {declared.declare_s:.1f} s",
+              flush=True)
+        per_plant_d = max(1, args.n_declared // P)
+        self.single(svc, pub, declared, 1, per_plant_d, 0.1)
+        self.latency(svc, pub, params, declared)
+        self.batches(svc, pub, declared, 1, args.batches_declared, 0.1)
+        pub.stop()
+        params.stop()
+
+        final = svc.stats()
+        svc.stop()
+        findings = log_findings(svc.log_path)
+
+        # --- table ---------------------------------------------------------------------------
+        mode_rows(report, declared, spec=True)
+        mode_rows(report, undeclared, spec=False)
+        report.section("no device connected")
+        ratio = p50_s / p50_r
+        report.row("model get p50, service/raw", f"{ratio:.2f} ({p50_s:.0f} / {p50_r:.0f} µs)",
+                   f"<= {TARGETS['get_ratio']:g}x", ratio <= TARGETS["get_ratio"])
+        report.row("memory per plant (RSS - RSS at 0 plants)", f"{_k(per_plant)} B",
+                   f"<= {_k(TARGETS['bytes_per_plant'])} B",
+                   per_plant <= TARGETS["bytes_per_plant"])
+        report.row("  without the one-time kernel load", f"{_k(per_plant_warm)} B",
+                   f"<= {_k(TARGETS['bytes_per_plant'])} B",
+                   per_plant_warm <= TARGETS["bytes_per_plant"])
+        report.row("registration", f"{_k(reg_rate)} plants/s")
+        report.section("whole run")
+        total_bad = final.queue_dropped + final.samples_rejected + final.gaps \
+            + final.duplicates
+        report.row("dropped / rejected / gaps / duplicates",
+                   f"{final.queue_dropped} / {final.samples_rejected} / {final.gaps} / "
+                   f"{final.duplicates}", "0", total_bad == 0)
+        report.row("service log warnings/errors", str(len(findings)), "0", not findings)
+        report.notes.append(
+            f"{final.samples_applied:,} samples applied, {final.params_published:,} "
+            f"ParamUpdates published; the service stopped {svc.stop_s:.1f} s after SIGINT "
+            f"(final checkpoint of {P:,} plants)")
+        report.notes.extend(f"service log: {line}" for line in findings[:10])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="2,000 plants and smaller N: a smoke run under a minute")
+    parser.add_argument("--keep", action="store_true", help="keep the temporary directory")
+    parser.add_argument("--plants", type=int, help="default 10,000 (quick: 2,000)")
+    args = parser.parse_args()
+    quick = args.quick
+    args.plants = args.plants or (2_000 if quick else 10_000)
+    if args.plants < 2:
+        parser.error("--plants must be >= 2")
+    args.n = 20_000 if quick else 200_000
+    args.n_declared = args.n // 2  # every plant's 10th sample is due: 1 ParamUpdate per plant
+    args.repeats = 1 if quick else 3
+    args.batch_plants = min(1_000, args.plants)
+    args.batches = 4 if quick else 20
+    args.batches_declared = 2
+    args.latency_s = 3.0 if quick else 10.0
+    args.warmup = 20 if quick else 50
+    args.blocks = 2 if quick else 6
+    args.run_timeout = 60.0 if quick else 180.0
+    args.rss_window_s = 2.0 if quick else 12.0
+
+    def on_term(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, on_term)
+    report = Report()
+    work = Path(tempfile.mkdtemp(prefix="wynda-bench-service-"))
+    started = time.monotonic()
+    status = 0
+    bench = Bench(args, work)
+    try:
+        bench.run(report)
+    except (BenchError, zenoh.ZError, KeyboardInterrupt) as exc:
+        print(f"benchmark failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        for svc in bench.services:
+            print(f"service log tail: {svc.log_tail()}", file=sys.stderr)
+        status = 1
+    finally:
+        bench.stop_all()
+        if args.keep or status:
+            print(f"kept {work}", file=sys.stderr)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+    report.print()
+    print(f"total {time.monotonic() - started:.0f} s")
+    if status == 0 and any(r[3] == "FAIL" for r in report.rows):
+        status = 2
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
