@@ -1966,33 +1966,27 @@ def _canonical_batch(payload: bytes, layout: SampleLayout) -> FastBatch | None:
     if not (payload.startswith(t_tpl, end) and payload.startswith(y_tpl, end + t1)
             and payload.startswith(u_tpl, end + y1) and payload.startswith(psi_tpl, end + u1)):
         return None
-    # Finite values: see _canonical_sample (a look at the last byte of every float64 first).
-    data = payload[end + t0 : end + t1]  # a fresh, aligned bytes object the array keeps
-    top = data[7::8]
-    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+    t = _finite_column(payload, end + t0, end + t1, t_shape)
+    y = _finite_column(payload, end + y0, end + y1, y_shape)
+    if t is None or y is None:
         return None
-    t = _wrap(t_shape, _F8, data)
-    data = payload[end + y0 : end + y1]
-    top = data[7::8]
-    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+    u = None if u0 is None else _finite_column(payload, end + u0, end + u1, u_shape)
+    psi = None if psi0 is None else _finite_column(payload, end + psi0, end + tail, psi_shape)
+    if (u is None and u0 is not None) or (psi is None and psi0 is not None):
         return None
-    y = _wrap(y_shape, _F8, data)
-    u: FloatArray | None = None
-    if u0 is not None:
-        data = payload[end + u0 : end + u1]
-        top = data[7::8]
-        if (0x7F in top or 0xFF in top) and not _all_finite(data):
-            return None
-        u = _wrap(u_shape, _F8, data)
-    psi: FloatArray | None = None
-    if psi0 is not None:
-        data = payload[end + psi0 : end + tail]
-        top = data[7::8]
-        if (0x7F in top or 0xFF in top) and not _all_finite(data):
-            return None
-        psi = _wrap(psi_shape, _F8, data)
     seq.setflags(write=False)
     return _new_tuple(FastBatch, (seq, t, y, u, psi))
+
+
+def _finite_column(payload: bytes, start: int, stop: int, shape: tuple[int, ...]
+                   ) -> FloatArray | None:
+    """The float64 column at payload[start:stop] as an array of `shape`, or None if a value
+    is not finite (see _canonical_sample: a look at the last byte of every float64 first)."""
+    data = payload[start:stop]  # a fresh, aligned bytes object the array keeps
+    top = data[7::8]
+    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+        return None
+    return _wrap(shape, _F8, data)
 
 
 def _fast_plain(data: object, encoding: str) -> tuple[Any, bytes, Format]:

@@ -7,7 +7,6 @@ imported `service.serve` is replaced by a recorder.
 from __future__ import annotations
 
 import logging
-import os
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -29,14 +28,7 @@ from wynda.cli import (
     settings_from_args,
 )
 
-
-@pytest.fixture(autouse=True)
-def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """No WYNDA_* variable of the developer's shell leaks in; relative paths land in tmp_path."""
-    for name in list(os.environ):
-        if name.upper().startswith("WYNDA_"):
-            monkeypatch.delenv(name)
-    monkeypatch.chdir(tmp_path)
+pytestmark = pytest.mark.usefixtures("clean_env")  # tests/conftest.py
 
 
 @pytest.fixture

@@ -4,7 +4,6 @@ setting and its source, and the Zenoh configuration built from them (no session 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +19,7 @@ from service._settings import (
     zenoh_config,
 )
 
-
-@pytest.fixture(autouse=True)
-def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """No WYNDA_* variable of the developer's shell leaks in; relative paths land in tmp_path."""
-    for name in list(os.environ):
-        if name.upper().startswith("WYNDA_"):
-            monkeypatch.delenv(name)
-    monkeypatch.chdir(tmp_path)
+pytestmark = pytest.mark.usefixtures("clean_env")  # tests/conftest.py
 
 
 def write_toml(tmp_path: Path, text: str, name: str = "wynda.toml") -> Path:
