@@ -68,6 +68,7 @@ _PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
 _SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
 _STOP: Final = object()
 _WRITE_SLICE: Final = 256  # plants per SQLite transaction of a checkpoint
+SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
 
@@ -142,6 +143,10 @@ class WyndaService:
         self._stopping = threading.Event()
         self._writes: queue.Queue[Any] = queue.Queue()
         self._full_checkpoint = False  # set by the writer when a save failed
+        # Set when a plant is registered or reset: the worker then saves the changed plants
+        # within SAVE_SOON_S, one transaction for a whole burst of registrations rather than
+        # one per plant.
+        self._save_soon = False
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -287,6 +292,7 @@ class WyndaService:
         s = self.settings
         wait = s.batch_wait_ms / 1000.0
         checkpoint_due = time.monotonic() + s.snapshot_interval_s
+        save_soon_due = 0.0
         log_due = time.monotonic() + s.stats_interval_s
         last_log = (time.monotonic(), 0, 0)
         while True:
@@ -313,6 +319,11 @@ class WyndaService:
                     self._publish(result)
                 except zenoh.ZError as exc:  # e.g. the session closing under us
                     log.error("publishing %d updates failed: %s", len(result.out.params), exc)
+            if self._save_soon and now >= save_soon_due:
+                save_soon_due = now + SAVE_SOON_S
+                with self._lock:
+                    self._save_soon = False
+                    self._writes.put(self.fleet.checkpoint(dirty_only=True))
             if now >= checkpoint_due:
                 checkpoint_due = now + s.snapshot_interval_s
                 full, self._full_checkpoint = self._full_checkpoint, False
@@ -431,7 +442,7 @@ class WyndaService:
             else:
                 snapshot = self.fleet.model(plant_id)
                 if outcome.created:
-                    self._writes.put(self.fleet.checkpoint(plant_ids=[plant_id]))
+                    self._save_soon = True
         if refusal is not None:
             self._refuse(query, refusal, fmt)
             return
@@ -490,7 +501,7 @@ class WyndaService:
                 if verb == "reset":
                     plant = self.fleet.reset(plant_id)
                     epoch = plant.epoch
-                    self._writes.put(self.fleet.checkpoint(plant_ids=[plant_id]))
+                    self._save_soon = True
                 else:
                     epoch = self.fleet.unregister(plant_id).epoch
                     self._writes.put(plant_id)
