@@ -67,7 +67,8 @@ log = logging.getLogger("wynda.service")
 _PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
 _SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
 _STOP: Final = object()
-_WRITE_SLICE: Final = 256  # plants per SQLite transaction of a checkpoint
+_WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
+_WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
@@ -378,11 +379,15 @@ class WyndaService:
                 return
             try:
                 if isinstance(job, Checkpoint):
-                    # In slices, sleeping between them: serialising 10⁴ observers holds the
-                    # GIL for ~0.5 s, and the worker must not wait that long for it.
+                    # In slices, resting 4× as long as each slice took: serialising 10⁴
+                    # observers holds the GIL for ~0.5 s, and the worker must not be starved
+                    # of it (a checkpoint then spreads over ~2.5 s of its interval). The
+                    # final checkpoint at shutdown runs flat out.
                     for start in range(0, len(job), _WRITE_SLICE):
+                        began = time.perf_counter()
                         store.save(job.slice(start, start + _WRITE_SLICE).records())
-                        time.sleep(0.002)
+                        if not self._stopping.is_set():
+                            time.sleep(max(0.001, _WRITE_REST * (time.perf_counter() - began)))
                 elif isinstance(job, str):
                     store.delete(job)
             except Exception:  # the writer must outlive a bad write; the next one retries

@@ -35,7 +35,7 @@ import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Final, cast
+from typing import Final, NamedTuple, cast
 
 import msgpack
 import numpy as np
@@ -321,8 +321,7 @@ class _GroupCopy:
                    group.awaiting_x0[rows].copy())
 
 
-@dataclass(frozen=True, slots=True)
-class _Entry:
+class _Entry(NamedTuple):  # a tuple: thousands are made under the service's lock
     plant_id: str
     spec: PlantSpec
     epoch: int
@@ -561,28 +560,25 @@ class Fleet:
             return Checkpoint([_Entry(one.plant_id, one.spec, one.epoch, one.rejected,
                                       one.format, _GroupCopy.of(one.group, one.slot), 0)
                                for one in chosen])
-        if dirty_only:
-            changed = set(self.dirty)
-            for group in self.groups.values():
-                changed.update(group.plants[s].plant_id for s in np.flatnonzero(group.dirty)
-                               .tolist() if s in group.plants)
-            ids = sorted(changed)
-        else:
-            ids = sorted(self.plants)
-        self.dirty.clear()
-        for group in self.groups.values():
-            group.dirty[:] = False
-        copies: dict[int, _GroupCopy] = {}
-        entries = []
-        for plant_id in ids:
+        for plant_id in self.dirty:  # registry changes join the stepped plants' flags
             plant = self.plants.get(plant_id)
-            if plant is None:
+            if plant is not None:
+                plant.group.dirty[plant.slot] = True
+        self.dirty.clear()
+        entries: list[_Entry] = []
+        for group in self.groups.values():
+            plants = group.plants
+            slots: list[int] = (np.flatnonzero(group.dirty).tolist() if dirty_only
+                                else list(plants))
+            group.dirty[:] = False
+            if not slots:
                 continue
-            copy = copies.get(id(plant.group))
-            if copy is None:
-                copy = copies[id(plant.group)] = _GroupCopy.of(plant.group)
-            entries.append(_Entry(plant_id, plant.spec, plant.epoch, plant.rejected,
-                                  plant.format, copy, plant.slot))
+            copy = _GroupCopy.of(group)
+            for slot in slots:
+                plant = plants.get(slot)
+                if plant is not None:
+                    entries.append(_Entry(plant.plant_id, plant.spec, plant.epoch,
+                                          plant.rejected, plant.format, copy, slot))
         return Checkpoint(entries)
 
     def restore(self, record: PlantRecord) -> Plant:
