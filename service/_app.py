@@ -148,6 +148,7 @@ class WyndaService:
         # within SAVE_SOON_S, one transaction for a whole burst of registrations rather than
         # one per plant.
         self._save_soon = False
+        self._writer_busy = False  # the writer is serialising a checkpoint
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -325,7 +326,9 @@ class WyndaService:
                 with self._lock:
                     self._save_soon = False
                     self._writes.put(self.fleet.checkpoint(dirty_only=True))
-            if now >= checkpoint_due:
+            if now >= checkpoint_due and not self._writer_busy:
+                # (while the writer is still on the previous one, plants stay dirty: the
+                # next checkpoint takes them, so checkpoints never pile up in memory)
                 checkpoint_due = now + s.snapshot_interval_s
                 full, self._full_checkpoint = self._full_checkpoint, False
                 with self._lock:
@@ -377,6 +380,7 @@ class WyndaService:
             job = self._writes.get()
             if job is _STOP:
                 return
+            self._writer_busy = True
             try:
                 if isinstance(job, Checkpoint):
                     # In slices, resting 4× as long as each slice took: serialising 10⁴
@@ -393,6 +397,8 @@ class WyndaService:
             except Exception:  # the writer must outlive a bad write; the next one retries
                 log.exception("store write failed: the next checkpoint saves every plant")
                 self._full_checkpoint = True
+            finally:
+                self._writer_busy = False
 
     # --- queries ----------------------------------------------------------------------------
 
