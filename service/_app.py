@@ -4,7 +4,7 @@
                                                                        │
                   worker thread ◀─────────── drains micro-batches ─────┘
                      │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
-                     ├─▶ put …/params (DROP), …/error (BLOCK)
+                     ├─▶ put …/params (DROP), …/error (BLOCK), through the outbound session
                      └─▶ every snapshot_interval_s: Fleet.checkpoint ─▶ writer thread ─▶ SQLite
     queryables (register, model, control, stats) answer in Zenoh's threads, under the lock
 
@@ -77,8 +77,10 @@ _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack")
 def _reply_format(query: zenoh.Query) -> Format:
     """``?format=json|msgpack`` wins; otherwise the request payload's encoding; msgpack."""
     wanted = query.parameters.get("format")
-    if wanted in ("json", "msgpack"):
-        return "json" if wanted == "json" else "msgpack"
+    if wanted == "json":
+        return "json"
+    if wanted == "msgpack":
+        return "msgpack"
     encoding = query.encoding
     if query.payload is not None and encoding is not None:
         try:
@@ -323,9 +325,10 @@ class WyndaService:
                     log.error("publishing %d updates failed: %s", len(result.out.params), exc)
             if self._save_soon and now >= save_soon_due:
                 save_soon_due = now + SAVE_SOON_S
-                with self._lock:
+                with self._lock:  # only the plants whose registry entry changed
                     self._save_soon = False
-                    self._writes.put(self.fleet.checkpoint(dirty_only=True))
+                    changed = [pid for pid in self.fleet.dirty if pid in self.fleet]
+                    self._writes.put(self.fleet.checkpoint(plant_ids=changed))
             if now >= checkpoint_due and not self._writer_busy:
                 # (while the writer is still on the previous one, plants stay dirty: the
                 # next checkpoint takes them, so checkpoints never pile up in memory)
@@ -531,7 +534,6 @@ class WyndaService:
         c = self.counters
         with self._lock:
             plants = len(self.fleet)
-            unknown = self.fleet.unknown_rejected
         return ServiceStats(
             zid=self._zid or "0", uptime_s=max(0.0, time.monotonic() - self._started),
             plants=plants, samples_received=c.received + self._dropped,
@@ -539,7 +541,7 @@ class WyndaService:
             gaps=c.gaps, unrecovered=c.gaps, queue_depth=len(self._queue),
             queue_capacity=self._capacity, queue_dropped=self._dropped,
             params_published=c.params, alerts_published=c.alerts,
-            errors_published=c.errors + 0 * unknown,
+            errors_published=c.errors,
         )
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:

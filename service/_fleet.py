@@ -376,7 +376,6 @@ class Fleet:
         self._psi_libs: list[tuple[CandidateLibrary, float]] = []
         self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
         self._specs: dict[bytes, _SharedSpec] = {}
-        self.unknown_rejected = 0
         self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
 
     # --- registry ---------------------------------------------------------------------------
@@ -614,7 +613,6 @@ class Fleet:
                 plant.limiter = _TokenBucket(self.error_burst, now)
             limiter = plant.limiter
         else:
-            self.unknown_rejected += 1
             found = self._unknown.get(plant_id)
             if found is None:
                 if len(self._unknown) >= _UNKNOWN_LIMITER_SIZE:
