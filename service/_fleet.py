@@ -179,10 +179,6 @@ class Plant:
     format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
     model_cache: tuple[tuple[object, ...], bytes] | None = None  # see Fleet.model_payload
 
-    @property
-    def library(self) -> CandidateLibrary | None:
-        return self.spec.library
-
 
 class _Group:
     """The plants of one shape (n, p): a bank and per-slot arrays."""
