@@ -22,10 +22,12 @@ Ingest of one micro-batch (`Fleet.ingest`):
    ones are duplicates, dropped and counted; jumps are counted as gaps;
 4. Ψ: built server-side from y and u for plants with a library, one `psi_batch` per
    (library, dt);
-5. step: in rounds — round r steps the r-th applied row of every plant in one bank call, so a
-   plant's samples are applied in order while plants are stepped side by side;
-6. publish: a ParamUpdate for each plant whose schedule (every k-th sample, at most f Hz) is
-   due, from its last applied row.
+5. step: in rounds — round r holds the r-th applied row of every plant, and all rounds go to
+   one `ObserverBank.step_rounds` call, so a plant's samples are applied in order while plants
+   are stepped side by side;
+6. publish: a ParamUpdate for every row that is its plant's k-th, 2k-th, … applied sample,
+   describing that very sample (with a rate limit: the plant's last due row, at most every
+   1/f s).
 """
 
 from __future__ import annotations
