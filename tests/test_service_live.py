@@ -386,3 +386,28 @@ def test_a_json_device_gets_json_back(session: zenoh.Session) -> None:
     finally:
         params.close()
         errors.close()
+
+
+@pytest.mark.parametrize(("mode", "endpoints"), [
+    ("client", ["tcp/127.0.0.1:7447"]),  # a client's own session publishes cheaply
+    ("peer", ["tcp/127.0.0.1:7447"]),
+    ("router", ["tcp/127.0.0.1:0"]),  # no fixed port to connect back to
+    ("router", []),
+])
+def test_the_main_session_publishes_unless_a_router_has_a_tcp_port(
+        mode: str, endpoints: list[str]) -> None:
+    from service._app import _outbound_session
+
+    config = zenoh.Config()
+    config.insert_json5("listen/endpoints", json.dumps(endpoints))
+    main_session = object()
+    assert _outbound_session(main_session, config, mode) is main_session  # type: ignore[arg-type]
+
+
+def test_the_service_publishes_through_its_own_client_session(
+        live: tuple[WyndaService, str]) -> None:
+    service, _ = live
+    outbound = service._outbound
+    assert outbound is not None
+    assert outbound is not service._session
+    assert str(outbound.info.zid()) != service.zid
