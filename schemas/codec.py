@@ -1550,27 +1550,13 @@ def _canonical_sample(payload: bytes, layout: SampleLayout) -> FastSample | None
             and payload.startswith(y_tpl, y_at) and payload.startswith(u_tpl, y1)
             and payload.startswith(psi_tpl, u1)):
         return None
-    # Finite values: a float64 is inf or NaN only if its exponent is all ones, so only if its
-    # last (little-endian) byte is 0x7f or 0xff; only then is the exact check needed.
-    data = payload[y0:y1]  # a fresh, aligned bytes object the array keeps
-    top = data[7::8]
-    if (0x7F in top or 0xFF in top) and not _all_finite(data):
+    y = _finite_column(payload, y0, y1, y_shape)
+    if y is None:
         return None
-    y = _wrap(y_shape, _F8, data)
-    u: FloatArray | None = None
-    if u0 is not None:
-        data = payload[u0:u1]
-        top = data[7::8]
-        if (0x7F in top or 0xFF in top) and not _all_finite(data):
-            return None
-        u = _wrap(u_shape, _F8, data)
-    psi: FloatArray | None = None
-    if psi0 is not None:
-        data = payload[psi0:end]
-        top = data[7::8]
-        if (0x7F in top or 0xFF in top) and not _all_finite(data):
-            return None
-        psi = _wrap(psi_shape, _F8, data)
+    u = None if u0 is None else _finite_column(payload, u0, u1, u_shape)
+    psi = None if psi0 is None else _finite_column(payload, psi0, end, psi_shape)
+    if (u is None and u0 is not None) or (psi is None and psi0 is not None):
+        return None
     return _new_tuple(FastSample, (seq, t, y, u, psi))
 
 
@@ -1981,7 +1967,8 @@ def _canonical_batch(payload: bytes, layout: SampleLayout) -> FastBatch | None:
 def _finite_column(payload: bytes, start: int, stop: int, shape: tuple[int, ...]
                    ) -> FloatArray | None:
     """The float64 column at payload[start:stop] as an array of `shape`, or None if a value
-    is not finite (see _canonical_sample: a look at the last byte of every float64 first)."""
+    is not finite. A float64 is inf or NaN only if its exponent is all ones, so only if its
+    last (little-endian) byte is 0x7f or 0xff; only then is the exact check needed."""
     data = payload[start:stop]  # a fresh, aligned bytes object the array keeps
     top = data[7::8]
     if (0x7F in top or 0xFF in top) and not _all_finite(data):
