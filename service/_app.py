@@ -74,6 +74,14 @@ _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack")
                                         "json": codec.encoding_for("json")}
 
 
+def _payload_format(query: zenoh.Query) -> Format:
+    """The format of a request's payload (msgpack unless it says JSON)."""
+    try:
+        return codec.format_of(str(query.encoding)) if query.encoding is not None else "msgpack"
+    except SchemaError:
+        return "msgpack"
+
+
 def _reply_format(query: zenoh.Query) -> Format:
     """``?format=json|msgpack`` wins; otherwise the request payload's encoding; msgpack."""
     wanted = query.parameters.get("format")
@@ -81,21 +89,7 @@ def _reply_format(query: zenoh.Query) -> Format:
         return "json"
     if wanted == "msgpack":
         return "msgpack"
-    encoding = query.encoding
-    if query.payload is not None and encoding is not None:
-        try:
-            return codec.format_of(str(encoding))
-        except SchemaError:
-            pass
-    return "msgpack"
-
-
-def _payload_format(query: zenoh.Query) -> Format:
-    """The format of a request's payload (msgpack unless it says JSON)."""
-    try:
-        return codec.format_of(str(query.encoding)) if query.encoding is not None else "msgpack"
-    except SchemaError:
-        return "msgpack"
+    return _payload_format(query) if query.payload is not None else "msgpack"
 
 
 def _plant_of(key: str, topic_suffix: str) -> str:
