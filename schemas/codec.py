@@ -157,6 +157,7 @@ __all__ = [
     "encode_param_updates",
     "encoding_for",
     "format_of",
+    "schema_error",
 ]
 
 Format = Literal["msgpack", "json"]
@@ -554,7 +555,7 @@ def _model_param_update(plant_id: object, epoch: object, seq: object, t: object,
         msg = ParamUpdate(plant_id=plant_id, epoch=epoch, seq=seq, t=t, theta=theta,
                           theta_std=theta_std, x_hat=x_hat, innovation=innovation, nis=nis)
     except ValidationError as exc:
-        raise _schema_error(exc) from None
+        raise schema_error(exc) from None
     return encode(msg)
 
 
@@ -1071,7 +1072,7 @@ _NAMED: Final = re.compile(r"([A-Za-z_][A-Za-z0-9_]*): (.*)", re.S)
 _EXPECTED_GOT: Final = re.compile(r"(?:expected )?(.*?), got (.*)", re.S)
 
 
-def _schema_error(exc: ValidationError) -> SchemaError:
+def schema_error(exc: ValidationError) -> SchemaError:
     """The first error of a pydantic ValidationError as a SchemaError."""
     first = exc.errors(include_url=False)[0]
     loc = [str(part) for part in first["loc"]]
@@ -1120,7 +1121,7 @@ def decode(data: bytes, encoding: str, type_: type[M]) -> M:
         with np.errstate(all="ignore"):  # validators' float warnings change no verdict
             return type_.model_validate(obj)
     except ValidationError as exc:
-        raise _schema_error(exc) from None
+        raise schema_error(exc) from None
 
 
 # --- the fast path ------------------------------------------------------------------------------

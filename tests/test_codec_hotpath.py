@@ -459,7 +459,7 @@ def reference_update(*args: Any) -> bytes | SchemaError:
     try:
         msg = ParamUpdate(**dict(zip(names, args, strict=True)))
     except ValidationError as exc:
-        return codec._schema_error(exc)
+        return codec.schema_error(exc)
     try:
         return encode(msg)
     except SchemaError as error:
