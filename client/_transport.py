@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import zenoh
 import zenoh.ext as zenoh_ext
 
+from client._errors import ServiceUnavailableError
 from schemas.errors import InvalidArgumentError
 
 __all__ = ["Handle", "RawMessage", "RawReply", "SamplePublisher", "Transport", "ZenohTransport",
@@ -123,7 +124,10 @@ class ZenohTransport:
     """`Transport` over one zenoh-python session (opened here, closed by `close`)."""
 
     def __init__(self, config: zenoh.Config) -> None:
-        self._session = zenoh.open(config)
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError as exc:  # nothing listens there, a bad config value
+            raise ServiceUnavailableError(f"cannot open a Zenoh session: {exc}") from None
 
     @property
     def session(self) -> zenoh.Session:

@@ -40,6 +40,7 @@ from service._settings import (
     zenoh_config,
 )
 from wynda import __version__
+from wynda._commands import add_commands
 
 __all__ = [
     "EXIT_FAILURE",
@@ -108,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(title="commands", dest="command", metavar="COMMAND")
     commands.required = True
     _add_serve(commands)
+    add_commands(commands)
     return parser
 
 

@@ -1,0 +1,231 @@
+"""The operator's commands: ``models``, ``model``, ``watch``, ``stats``.
+
+Each connects a `WyndaClient` as a Zenoh client (default ``tcp/127.0.0.1:7447``, the embedded
+router of ``wynda serve``), prints, and closes it. Refusals by the service (an unknown plant)
+and an unreachable service are runtime failures (exit 1) with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any, TypeAlias
+
+from client import DEFAULT_ENDPOINT, WyndaClient
+from schemas.messages import DriftAlert, ErrorReport, Message, ParamUpdate
+from wynda._output import as_json, console, print_json, print_table
+
+__all__ = ["add_client_options", "add_commands", "open_client"]
+
+Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+
+
+def add_client_options(parser: argparse.ArgumentParser) -> None:
+    """How a command reaches the service."""
+    parser.add_argument("--connect", action="append", metavar="EP",
+                        help=f"Zenoh endpoint of the service or a router (default "
+                             f"{DEFAULT_ENDPOINT}); repeat for several")
+    parser.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                        help="a Zenoh config file (JSON5) to use instead of the defaults")
+    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                        help="seconds to wait for the service's answers (default 5)")
+
+
+def open_client(args: argparse.Namespace) -> WyndaClient:
+    connect = args.connect or (None if args.zenoh_config else DEFAULT_ENDPOINT)
+    return WyndaClient(connect, zenoh_config=args.zenoh_config, timeout=args.timeout)
+
+
+def add_commands(commands: Subparsers) -> None:
+    _add_models(commands)
+    _add_model(commands)
+    _add_watch(commands)
+    _add_stats(commands)
+
+
+# --- models -------------------------------------------------------------------------------------
+
+
+def _add_models(commands: Subparsers) -> None:
+    cmd = commands.add_parser("models", help="list the registered plants and their health",
+                              description="One line per plant whose id matches PATTERN.")
+    cmd.add_argument("pattern", nargs="?", default="*",
+                     help="'*' (default), a plant id, or e.g. 'motor-*'")
+    cmd.add_argument("--json", action="store_true", help="print the ModelSnapshots as JSON")
+    add_client_options(cmd)
+    cmd.set_defaults(run=_cmd_models)
+
+
+def _cmd_models(args: argparse.Namespace) -> int:
+    with open_client(args) as client:
+        found = client.models(args.pattern)
+    if args.json:
+        print_json([as_json(m) for m in found.values()])
+        return 0
+    rows = [(m.plant_id, f"{m.spec.n}×{m.spec.p}", m.epoch,
+             "-" if m.last_seq is None else m.last_seq, m.samples_applied, m.rejected,
+             m.duplicates, m.gaps, sum(1 for a in m.alerts if not a.cleared),
+             "ok" if m.health.ok else "; ".join(m.health.problems))
+            for m in found.values()]
+    print_table(f"{len(rows)} plant(s)", ["plant", "n×p", "epoch", "last seq", "applied",
+                                          "rejected", "dup", "gaps", "alerts", "health"],
+                rows, right=("epoch", "last seq", "applied", "rejected", "dup", "gaps",
+                             "alerts"))
+    return 0
+
+
+# --- model --------------------------------------------------------------------------------------
+
+
+def _add_model(commands: Subparsers) -> None:
+    cmd = commands.add_parser(
+        "model", help="one plant's parameters θ̂ ± σ and its identified equations",
+        description="θ̂ ± σθ of every term (or of those above --threshold), the identified "
+                    "equations and the recent drift alerts of PLANT.")
+    cmd.add_argument("plant", help="the plant id")
+    cmd.add_argument("--threshold", type=float, default=0.0, metavar="T",
+                     help="show only terms with |θ̂| ≥ T (default: all)")
+    cmd.add_argument("--json", action="store_true", help="print the ModelSnapshot as JSON")
+    add_client_options(cmd)
+    cmd.set_defaults(run=_cmd_model)
+
+
+def _cmd_model(args: argparse.Namespace) -> int:
+    with open_client(args) as client:
+        m = client.model(args.plant)
+    if args.json:
+        print_json(as_json(m))
+        return 0
+    out = console()
+    out.print(f"[bold]{m.plant_id}[/bold]  epoch {m.epoch}  last seq "
+              f"{'-' if m.last_seq is None else m.last_seq}  applied {m.samples_applied}  "
+              f"rejected {m.rejected}  gaps {m.gaps}  "
+              f"health {'ok' if m.health.ok else '; '.join(m.health.problems)}")
+    rows = [(name, f"{theta:+.6g}", f"± {std:.3g}")
+            for name, theta, std in zip(m.term_names, m.theta.tolist(), m.theta_std.tolist(),
+                                        strict=True)
+            if abs(theta) >= args.threshold]
+    print_table(None, ["term", "θ̂", "σθ"], rows, right=("θ̂", "σθ"))
+    if m.equations:
+        out.print("\n[bold]equations[/bold]")
+        for line in m.equations:
+            out.print("  " + line)
+    if m.alerts:
+        out.print("\n[bold]recent alerts[/bold]")
+        for alert in m.alerts:
+            out.print("  " + _alert_line(alert))
+    return 0
+
+
+def _alert_line(alert: DriftAlert) -> str:
+    if alert.cleared:
+        return f"{alert.plant_id}  t={alert.t:.3f}  cleared ({alert.alert_id})"
+    top = ", ".join(f"{c.term} {c.before:+.4g}→{c.now:+.4g} ({c.delta_sigma:+.1f}σ)"
+                    for c in alert.changes[:3])
+    change = "" if alert.change_t is None else f" change at t={alert.change_t:.3f}"
+    return (f"{alert.plant_id}  DRIFT at t={alert.t:.3f}{change}  {alert.detector} "
+            f"{alert.statistic:.1f} > {alert.threshold:.1f}  action {alert.action}  {top}")
+
+
+# --- watch --------------------------------------------------------------------------------------
+
+
+def _add_watch(commands: Subparsers) -> None:
+    cmd = commands.add_parser(
+        "watch", help="follow parameter updates, drift alerts and errors as they come",
+        description="Print each message the service publishes for plants matching PATTERN "
+                    "until Ctrl-C, --count messages or --duration seconds.")
+    cmd.add_argument("pattern", nargs="?", default="*", help="'*' (default), an id, 'motor-*'")
+    cmd.add_argument("--params", action="store_true", help="parameter updates")
+    cmd.add_argument("--alerts", action="store_true", help="drift alerts")
+    cmd.add_argument("--errors", action="store_true", help="error reports")
+    cmd.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    cmd.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    cmd.add_argument("--json", action="store_true", help="one JSON object per line")
+    add_client_options(cmd)
+    cmd.epilog = "Without --params/--alerts/--errors: params and alerts."
+    cmd.set_defaults(run=_cmd_watch)
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    kinds = [k for k in ("params", "alerts", "errors") if getattr(args, k)] or ["params",
+                                                                             "alerts"]
+    inbox: queue.Queue[tuple[str, Message]] = queue.Queue()
+    deadline = math.inf if args.duration is None else time.monotonic() + args.duration
+    seen = 0
+    with open_client(args) as client:
+        if "params" in kinds:
+            client.subscribe_params(args.pattern, lambda m: inbox.put(("params", m)))
+        if "alerts" in kinds:
+            client.subscribe_alerts(args.pattern, lambda m: inbox.put(("alert", m)))
+        if "errors" in kinds:
+            client.subscribe_errors(args.pattern, lambda m: inbox.put(("error", m)))
+        while args.count is None or seen < args.count:
+            wait = min(0.2, deadline - time.monotonic())
+            if wait <= 0:
+                break
+            try:
+                kind, message = inbox.get(timeout=wait)
+            except queue.Empty:
+                continue
+            seen += 1
+            if args.json:
+                sys.stdout.write(json.dumps({"kind": kind, "message": as_json(message)}) + "\n")
+            else:
+                sys.stdout.write(_watch_line(kind, message) + "\n")
+            sys.stdout.flush()
+    return 0
+
+
+def _watch_line(kind: str, message: Message) -> str:
+    if isinstance(message, ParamUpdate):
+        theta = " ".join(f"{v:+.4g}" for v in message.theta[:8].tolist())
+        more = " …" if message.theta.shape[0] > 8 else ""
+        return (f"params {message.plant_id} seq {message.seq} t {message.t:.3f} "
+                f"nis {message.nis:.2f} θ̂ [{theta}{more}]")
+    if isinstance(message, DriftAlert):
+        return "alert  " + _alert_line(message)
+    if isinstance(message, ErrorReport):
+        return (f"error  {message.plant_id} {message.code} seq {message.seq} "
+                f"{message.field or ''}: {message.message}")
+    return f"{kind} {message!r}"
+
+
+# --- stats --------------------------------------------------------------------------------------
+
+
+def _add_stats(commands: Subparsers) -> None:
+    cmd = commands.add_parser("stats", help="the services' counters, queue and rates",
+                              description="ServiceStats of every reachable wynda service.")
+    cmd.add_argument("--json", action="store_true", help="print the ServiceStats as JSON")
+    add_client_options(cmd)
+    cmd.set_defaults(run=_cmd_stats)
+
+
+_STATS_FIELDS = ("plants", "samples_received", "samples_applied", "samples_rejected",
+                 "duplicates", "gaps", "queue_depth", "queue_capacity", "queue_dropped",
+                 "params_published", "alerts_published", "errors_published")
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    with open_client(args) as client:
+        found = client.stats()
+    if args.json:
+        print_json([as_json(s) for s in found])
+        return 0
+    if not found:
+        print("no wynda service answered", file=sys.stderr)
+        return 1
+    for stats in found:
+        data: dict[str, Any] = as_json(stats)
+        rows = [("uptime", f"{stats.uptime_s:.1f} s")]
+        rows += [(name.replace("_", " "), data[name]) for name in _STATS_FIELDS if name in data]
+        rows += [(name.replace("_", " "), f"{value:.1f}") for name, value in data.items()
+                 if name.endswith("_per_s")]
+        print_table(f"service {stats.zid}", ["", "value"], rows, right=("value",))
+    return 0
