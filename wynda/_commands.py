@@ -12,6 +12,7 @@ import json
 import math
 import queue
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, TypeAlias
@@ -42,10 +43,170 @@ def open_client(args: argparse.Namespace) -> WyndaClient:
 
 
 def add_commands(commands: Subparsers) -> None:
+    _add_simulate(commands)
     _add_models(commands)
     _add_model(commands)
     _add_watch(commands)
     _add_stats(commands)
+    _add_plot(commands)
+
+
+# --- simulate -----------------------------------------------------------------------------------
+
+
+def _drift_factor(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError(text)
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected PARAM=FACTOR such as k=0.5, got {text!r}"
+                                         ) from None
+
+
+def _add_simulate(commands: Subparsers) -> None:
+    from client.simulate import SYSTEM_NAMES
+
+    cmd = commands.add_parser(
+        "simulate", help="stream a simulated fleet of one benchmark system to the service",
+        description="Register N simulated plants of SYSTEM (each with its own parameters "
+                    "around the truth) and stream their samples, in real time or flat out.")
+    cmd.add_argument("system", choices=SYSTEM_NAMES, metavar="SYSTEM",
+                     help="one of: " + ", ".join(SYSTEM_NAMES))
+    cmd.add_argument("--plants", type=int, default=1, metavar="N", help="fleet size (1)")
+    cmd.add_argument("--duration", type=float, metavar="S",
+                     help="plant seconds per plant (default: the system's horizon)")
+    pace = cmd.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, metavar="X",
+                      help="real time × X (default 1: each plant at its own sample rate)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
+    cmd.add_argument("--batch", type=int, default=50, metavar="K",
+                     help="samples per SampleBatch message (default 50; 1 sends batches of 1)")
+    cmd.add_argument("--noise", type=float, metavar="STD",
+                     help="measurement-noise std (default: the system's)")
+    cmd.add_argument("--spread", type=float, default=0.1, metavar="F",
+                     help="relative spread of each plant's parameters around the truth (0.1)")
+    cmd.add_argument("--drift-at", type=float, metavar="T",
+                     help="plant time of a parameter step (with --drift)")
+    cmd.add_argument("--drift", type=_drift_factor, action="append", metavar="PARAM=FACTOR",
+                     help="multiply a physical parameter by FACTOR at --drift-at, e.g. k=0.5")
+    cmd.add_argument("--seed", type=int, default=0, help="fixes parameters and noise (0)")
+    cmd.add_argument("--id-prefix", metavar="PREFIX", help="plant ids PREFIX-000, … "
+                     "(default: the system's name)")
+    cmd.add_argument("--record", type=Path, metavar="FILE",
+                     help="also record the ParamUpdates and alerts to FILE (JSON lines), "
+                          "for `wynda plot --recording`")
+    cmd.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_client_options(cmd)
+    cmd.set_defaults(run=_cmd_simulate)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from client.plots import Recording
+    from client.simulate import DriftScenario, Streamer, simulated_fleet
+    from wynda._output import progress
+
+    if (args.drift_at is None) != (args.drift is None):
+        print("wynda: error: --drift-at and --drift go together", file=sys.stderr)
+        return 2
+    drift = None if args.drift is None else DriftScenario(
+        t_change=args.drift_at, relative=dict(args.drift))
+    plants = simulated_fleet(args.system, args.plants, seed=args.seed, spread=args.spread,
+                             noise_std=args.noise, duration_s=args.duration, drift=drift,
+                             id_prefix=args.id_prefix)
+    streamer = Streamer(plants, batch=args.batch, speed=args.speed)
+    recording = Recording()
+    lock = threading.Lock()
+
+    def keep(message: ParamUpdate | DriftAlert) -> None:
+        with lock:
+            if isinstance(message, ParamUpdate):
+                recording.add_param(message)
+            else:
+                recording.add_alert(message)
+
+    with open_client(args) as client:
+        client.wait_for_service(timeout=args.timeout)
+        for plant in plants:
+            client.register(plant.plant_id, plant.spec(), replace=True)
+        if args.record is not None:
+            pattern = plants[0].plant_id.rsplit("-", 1)[0] + "-*"
+            client.subscribe_params(pattern, keep)
+            client.subscribe_alerts(pattern, keep)
+            time.sleep(0.3)  # let the subscriptions reach the router
+        with progress(f"{args.system} × {len(plants)}", streamer.total_samples) as update:
+            report = streamer.run(client, realtime=not args.fast,
+                                  progress=lambda sent, _total: update(sent))
+        if args.record is not None:
+            time.sleep(1.0)  # the last updates are in flight
+    if args.record is not None:
+        with lock:
+            recording.save(args.record)
+    summary = {"system": args.system, "plants": len(plants), "samples": report.samples,
+               "messages": report.messages, "elapsed_s": round(report.elapsed_s, 3),
+               "samples_per_s": round(report.samples_per_s, 1),
+               "late_s": round(report.late_s, 3),
+               "plant_ids": [plant.plant_id for plant in plants]}
+    if args.json:
+        print_json(summary)
+    else:
+        console().print(
+            f"sent {report.samples:,} samples of {len(plants)} {args.system} plant(s) in "
+            f"{report.messages:,} messages, {report.elapsed_s:.1f} s "
+            f"({report.samples_per_s:,.0f} samples/s)"
+            + (f"; recorded to {args.record}" if args.record else ""))
+    return 0
+
+
+# --- plot ---------------------------------------------------------------------------------------
+
+
+def _add_plot(commands: Subparsers) -> None:
+    cmd = commands.add_parser(
+        "plot", help="plot one plant's parameters over time (live or from a recording)",
+        description="θ̂ ± 2σ of every term of PLANT over time, one panel per equation, alerts "
+                    "marked: from a recording (`wynda simulate --record`) or live for "
+                    "--duration seconds.")
+    cmd.add_argument("plant", help="the plant id")
+    source = cmd.add_mutually_exclusive_group()
+    source.add_argument("--recording", type=Path, metavar="FILE",
+                        help="a recording written by `wynda simulate --record`")
+    source.add_argument("--duration", type=float, default=10.0, metavar="S",
+                        help="record the plant's live updates for S seconds (default 10)")
+    cmd.add_argument("--out", type=Path, metavar="PNG", help="the image (default PLANT.png)")
+    add_client_options(cmd)
+    cmd.set_defaults(run=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from client.plots import Recording, plot_plant
+
+    out = args.out or Path(f"{args.plant}.png")
+    if args.recording is not None:
+        recording = Recording.load(args.recording)
+        names = None
+        if args.plant not in recording.plant_ids:
+            print(f"wynda: error: {args.recording} has no updates of {args.plant!r} (it has "
+                  f"{', '.join(recording.plant_ids[:5]) or 'none'})", file=sys.stderr)
+            return 1
+    else:
+        recording = Recording()
+        with open_client(args) as client:
+            names = client.model(args.plant).term_names
+            sub = client.subscribe_params(args.plant)
+            deadline = time.monotonic() + args.duration
+            while (left := deadline - time.monotonic()) > 0:
+                update = sub.recv(timeout=min(left, 0.5))
+                if update is not None:
+                    recording.add_param(update)
+        if not recording.plant_ids:
+            print(f"wynda: error: no updates of {args.plant!r} arrived in {args.duration:g} s",
+                  file=sys.stderr)
+            return 1
+    path = plot_plant(recording, args.plant, out, term_names=names)
+    console().print(f"wrote {path} ({len(recording.updates(args.plant))} updates)")
+    return 0
 
 
 # --- models -------------------------------------------------------------------------------------

@@ -25,7 +25,9 @@ __all__ = ["as_json", "console", "print_json", "print_table", "progress"]
 
 def console() -> Console:
     """A console on the current stdout (looked up each time: tests capture sys.stdout)."""
-    return Console(file=sys.stdout, highlight=False, soft_wrap=True)
+    # Not a terminal (a pipe, a log, a test): wide enough that no table column is cut.
+    width = None if sys.stdout.isatty() else 200
+    return Console(file=sys.stdout, highlight=False, width=width)
 
 
 def as_json(message: Message) -> Any:

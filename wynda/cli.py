@@ -41,6 +41,7 @@ from service._settings import (
 )
 from wynda import __version__
 from wynda._commands import add_commands
+from wynda._demo import add_demo
 
 __all__ = [
     "EXIT_FAILURE",
@@ -109,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(title="commands", dest="command", metavar="COMMAND")
     commands.required = True
     _add_serve(commands)
+    add_demo(commands)
     add_commands(commands)
     return parser
 
