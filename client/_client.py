@@ -344,6 +344,26 @@ class WyndaClient:
             plant.next_seq = first + K
         return range(first, first + K)
 
+    def wait_applied(self, plant_id: str, timeout: float = 30.0) -> ModelSnapshot:
+        """Block until the service has applied every sample this client published for
+        `plant_id` (or skipped it as a duplicate); returns the plant's model then.
+
+        Raises:
+            ServiceUnavailableError: not within `timeout` seconds (samples lost in transit,
+                or a service that is behind).
+        """
+        target = self._plant(plant_id).next_seq - 1
+        deadline = time.monotonic() + timeout
+        while True:
+            snapshot = self.model(plant_id)
+            if target < 0 or (snapshot.last_seq is not None and snapshot.last_seq >= target):
+                return snapshot
+            if time.monotonic() > deadline:
+                raise ServiceUnavailableError(
+                    f"{plant_id}: the service applied up to seq {snapshot.last_seq}, not "
+                    f"{target}, within {timeout:g} s")
+            time.sleep(0.02)
+
     def next_seq(self, plant_id: str) -> int:
         """The seq the plant's next sample will get from this client."""
         return self._plant(plant_id).next_seq

@@ -168,8 +168,8 @@ def test_bad_samples_raise_before_sending_and_consume_no_seq(client: WyndaClient
         client.publish_batch("cl-bad", np.zeros((4, 2)))
     assert client.next_seq("cl-bad") == 0
     client.publish("cl-bad", traj.y[0])  # type: ignore[attr-defined]
-    wait_applied(client, "cl-bad", 0)
-    model = client.model("cl-bad")
+    model = client.wait_applied("cl-bad")
+    assert model.last_seq == 0
     assert model.rejected == 0
     assert model.samples_applied == 1
     assert errors.recv(timeout=0.3) is None  # nothing bad ever reached the service
