@@ -4,7 +4,7 @@ The service writes the fleet here from a background thread so that a restart res
 plant and carries on from its last applied ``seq``. The store is one SQLite file of one table::
 
     plants(plant_id TEXT PRIMARY KEY, spec TEXT, epoch INTEGER, last_seq INTEGER NULL,
-           counters TEXT, observer BLOB, saved_at REAL)
+           counters TEXT, observer BLOB, format TEXT, saved_at REAL, drift BLOB NULL)
 
 * ``spec`` is the PlantSpec as JSON (``schemas.codec``), readable with the ``sqlite3`` shell;
 * ``counters`` is a JSON object of non-negative ints;
@@ -12,6 +12,9 @@ plant and carries on from its last applied ``seq``. The store is one SQLite file
   type 1 laid out as on the wire (``schemas.codec``): ``ndim`` (uint8), the dimensions (uint32
   each), then the values as float64, all little-endian. Raw bytes, so a restore is
   bit-identical; never pickle, so opening a store cannot run code.
+* ``drift`` is the plant's drift-detector state and recent alerts, in the same msgpack form
+  (NULL: none yet). Schema version 2 added it; a version-1 store is migrated in place (one
+  ``ALTER TABLE … ADD COLUMN``, in a transaction) when it is opened.
 
 The file is marked as ours with ``PRAGMA application_id`` and versioned with ``PRAGMA
 user_version``. A file that is not SQLite, belongs to another application or has a newer schema
@@ -50,7 +53,7 @@ from service.engine import SnapshotError, WyNDAObserver
 __all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "PlantRecord", "Store"]
 
 APPLICATION_ID: Final = 0x57594E44  # "WYND"
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 
 _MAX_INT: Final = 2**63 - 1  # SQLite's INTEGER, and the protocol's Seq
 _SQLITE_MAGIC: Final = b"SQLite format 3\x00"
@@ -66,24 +69,26 @@ CREATE TABLE plants (
     counters TEXT NOT NULL,
     observer BLOB NOT NULL,
     format   TEXT NOT NULL,
-    saved_at REAL NOT NULL
+    saved_at REAL NOT NULL,
+    drift    BLOB
 )"""
 _COLUMNS: Final = ("plant_id", "spec", "epoch", "last_seq", "counters", "observer", "format",
-                   "saved_at")
+                   "saved_at", "drift")
+_MIGRATIONS: Final = {1: "ALTER TABLE plants ADD COLUMN drift BLOB"}  # from version k to k+1
 _UPSERT: Final = (
-    "INSERT INTO plants (plant_id, spec, epoch, last_seq, counters, observer, format, saved_at) "
-    "VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plant_id) DO UPDATE SET "
+    "INSERT INTO plants (plant_id, spec, epoch, last_seq, counters, observer, format, saved_at, "
+    "drift) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plant_id) DO UPDATE SET "
     "spec = excluded.spec, epoch = excluded.epoch, last_seq = excluded.last_seq, "
     "counters = excluded.counters, observer = excluded.observer, format = excluded.format, "
-    "saved_at = excluded.saved_at"
+    "saved_at = excluded.saved_at, drift = excluded.drift"
 )
 _SELECT: Final = (
-    "SELECT plant_id, spec, epoch, last_seq, counters, observer, format FROM plants "
+    "SELECT plant_id, spec, epoch, last_seq, counters, observer, format, drift FROM plants "
     "ORDER BY plant_id"
 )
 _FORMATS: Final = ("msgpack", "json")
 
-_Row = tuple[str, str, int, int | None, str, bytes, str, float]
+_Row = tuple[str, str, int, int | None, str, bytes, str, float, bytes | None]
 
 
 # --- records ---------------------------------------------------------------------------------
@@ -107,6 +112,7 @@ class PlantRecord:
     counters: Mapping[str, int]
     observer: Mapping[str, Any]
     format: Format = "msgpack"  # the encoding the plant registered with (its replies, params)
+    drift: Mapping[str, Any] | None = None  # drift-detector state and recent alerts
 
     def __post_init__(self) -> None:
         validate_plant_id(self.plant_id)
@@ -121,6 +127,8 @@ class PlantRecord:
         if not isinstance(self.observer, Mapping):
             raise InvalidArgumentError("observer", "a mapping (WyNDAObserver.snapshot())",
                                        type(self.observer).__name__)
+        if self.drift is not None and not isinstance(self.drift, Mapping):
+            raise InvalidArgumentError("drift", "a mapping or None", type(self.drift).__name__)
 
 
 def _check_int(value: object, name: str) -> int:
@@ -182,21 +190,22 @@ def _unpack_ext(code: int, data: bytes) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8", offset=offset).reshape(shape).astype(np.float64)
 
 
-def _encode_observer(packer: msgpack.Packer, snapshot: Mapping[str, Any]) -> bytes:
+def _encode_blob(packer: msgpack.Packer, snapshot: Mapping[str, Any],
+                 field: str = "observer") -> bytes:
     for key in snapshot:
         if not isinstance(key, str):
-            raise InvalidArgumentError("observer", "str keys", _short(key))
+            raise InvalidArgumentError(field, "str keys", _short(key))
     try:
         blob: bytes = packer.pack(snapshot if type(snapshot) is dict else dict(snapshot))
     except (TypeError, ValueError, OverflowError) as exc:
         packer.reset()
         raise InvalidArgumentError(
-            "observer", "plain data and float arrays (WyNDAObserver.snapshot())", str(exc)
+            field, "plain data and float arrays (a snapshot)", str(exc)
         ) from None
     return blob
 
 
-def _decode_observer(blob: bytes) -> dict[str, Any]:
+def _decode_blob(blob: bytes) -> dict[str, Any]:
     try:
         data = msgpack.unpackb(blob, raw=False, ext_hook=_unpack_ext, strict_map_key=True)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
@@ -250,7 +259,7 @@ class Store:
         """
         self._path = Path(path)
         self._lock = threading.Lock()
-        fresh = self._inspect()
+        version = self._inspect()
         try:
             conn = sqlite3.connect(self._path, isolation_level=None, check_same_thread=False)
         except sqlite3.Error as exc:
@@ -261,8 +270,10 @@ class Store:
                 raise StoreError(self._path, f"cannot use WAL journal mode (got {mode!r})")
             conn.execute("PRAGMA synchronous = NORMAL")
             conn.execute("PRAGMA busy_timeout = 5000")
-            if fresh:
+            if version is None:
                 self._initialise(conn)
+            elif version < SCHEMA_VERSION:
+                self._migrate(conn, version)
         except BaseException as exc:
             conn.close()
             if isinstance(exc, sqlite3.Error):
@@ -276,8 +287,9 @@ class Store:
 
     # --- opening ---------------------------------------------------------------------------
 
-    def _inspect(self) -> bool:
-        """Check the file before anything writes to it; True if it is new (to initialise).
+    def _inspect(self) -> int | None:
+        """Check the file before anything writes to it; its schema version, or None if it is
+        new (to initialise).
 
         The header is read directly first (cheap, and refuses most foreign files before SQLite
         opens them), then through a read-only connection, which cannot checkpoint or roll back
@@ -288,7 +300,7 @@ class Store:
             with path.open("rb") as file:
                 header = file.read(100)
         except FileNotFoundError:
-            return True
+            return None
         except OSError as exc:
             raise StoreError(path, f"cannot read: {exc}") from exc
         has_wal = path.with_name(path.name + "-wal").exists()
@@ -301,7 +313,7 @@ class Store:
             (application_id,) = struct.unpack_from(">I", header, 68)
             self._check_marks(application_id, user_version, has_tables=False)
         elif not has_wal:
-            return True  # an empty file: SQLite's empty database
+            return None  # an empty file: SQLite's empty database
         # Without a WAL file the main file is the whole database: read it as immutable, so
         # that not even a -shm or -wal file appears next to a file we may refuse.
         mode = "ro" if has_wal else "ro&immutable=1"
@@ -318,19 +330,20 @@ class Store:
             )}
             self._check_marks(application_id, user_version, has_tables=bool(tables))
             if application_id == 0:
-                return True  # an empty, unmarked SQLite file: ours to initialise
+                return None  # an empty, unmarked SQLite file: ours to initialise
             problems = [row[0] for row in conn.execute("PRAGMA quick_check(5)")]
             if problems != ["ok"]:
                 raise StoreError(path, f"corrupt database: {'; '.join(map(str, problems))}")
             columns = tuple(row[1] for row in conn.execute("PRAGMA table_info(plants)"))
-            if columns != _COLUMNS:
+            expected = _COLUMNS[: len(_COLUMNS) - (SCHEMA_VERSION - user_version)]
+            if columns != expected:
                 raise StoreError(path, f"table 'plants' has columns {columns}, expected "
-                                       f"{_COLUMNS}")
+                                       f"{expected}")
         except sqlite3.Error as exc:
             raise StoreError(path, f"not a SQLite database or corrupt: {exc}") from exc
         finally:
             conn.close()
-        return False
+        return int(user_version)
 
     def _check_marks(self, application_id: int, user_version: int, *, has_tables: bool) -> None:
         """Refuse a file whose application_id / user_version / tables are not a wynda store."""
@@ -344,8 +357,22 @@ class Store:
         if application_id == APPLICATION_ID and user_version > SCHEMA_VERSION:
             raise StoreError(self._path, f"schema version {user_version} is newer than "
                                          f"{SCHEMA_VERSION}, the newest this wynda reads")
-        if application_id == APPLICATION_ID and user_version < SCHEMA_VERSION:
+        if application_id == APPLICATION_ID and user_version not in _MIGRATIONS \
+                and user_version != SCHEMA_VERSION:
             raise StoreError(self._path, f"unknown schema version {user_version}")
+
+    @staticmethod
+    def _migrate(conn: sqlite3.Connection, version: int) -> None:
+        """Bring a store of an older schema version up to date, in one transaction."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for step in range(version, SCHEMA_VERSION):
+                conn.execute(_MIGRATIONS[step])
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
 
     @staticmethod
     def _initialise(conn: sqlite3.Connection) -> None:
@@ -385,7 +412,7 @@ class Store:
         return [self._record(row, specs) for row in rows]
 
     def _record(self, row: tuple[Any, ...], specs: dict[object, PlantSpec]) -> PlantRecord:
-        plant_id, spec_text, epoch, last_seq, counters_text, blob, fmt = row
+        plant_id, spec_text, epoch, last_seq, counters_text, blob, fmt, drift_blob = row
 
         def fail(field: str, reason: object) -> StoreError:
             return StoreError(self._path, f"plant {plant_id!r}: field {field!r}: {reason}")
@@ -418,7 +445,7 @@ class Store:
         if not isinstance(blob, bytes):
             raise fail("observer", f"expected a blob, got {type(blob).__name__}")
         try:
-            observer = _decode_observer(blob)
+            observer = _decode_blob(blob)
             restored = WyNDAObserver.from_snapshot(observer)
         except SnapshotError as exc:
             raise fail(f"observer.{exc.field}", exc) from None
@@ -429,7 +456,15 @@ class Store:
                                    f"does not match the spec's {(spec.n, spec.p)}")
         if fmt not in _FORMATS:
             raise fail("format", f"expected 'msgpack' or 'json', got {_short(fmt)}")
-        return PlantRecord(plant_id, spec, epoch, last_seq, counters, observer, fmt)
+        drift = None
+        if drift_blob is not None:
+            if not isinstance(drift_blob, bytes):
+                raise fail("drift", f"expected a blob, got {type(drift_blob).__name__}")
+            try:
+                drift = _decode_blob(drift_blob)
+            except ValueError as exc:
+                raise fail("drift", exc) from None
+        return PlantRecord(plant_id, spec, epoch, last_seq, counters, observer, fmt, drift)
 
     def save(self, records: Iterable[PlantRecord]) -> int:
         """Insert or replace every record, all in one transaction; the number saved.
@@ -458,9 +493,10 @@ class Store:
                 record.epoch,
                 record.last_seq,
                 json.dumps(dict(record.counters), separators=(",", ":")),
-                _encode_observer(packer, record.observer),
+                _encode_blob(packer, record.observer),
                 record.format,
                 saved_at,
+                None if record.drift is None else _encode_blob(packer, record.drift, "drift"),
             ))
         with self._lock:
             conn = self._connection()

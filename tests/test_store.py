@@ -41,7 +41,8 @@ def make_record(plant_id: str = "pump-1", epoch: int = 0, last_seq: int | None =
                 observer: WyNDAObserver | None = None, **kwargs: Any) -> PlantRecord:
     snapshot = (observer or make_observer()).snapshot()
     return PlantRecord(plant_id, kwargs.get("spec", SPEC), epoch, last_seq,
-                       kwargs.get("counters", COUNTERS), kwargs.get("snapshot", snapshot))
+                       kwargs.get("counters", COUNTERS), kwargs.get("snapshot", snapshot),
+                       drift=kwargs.get("drift"))
 
 
 def summary(records: list[PlantRecord]) -> list[tuple[str, int, int | None, dict[str, int]]]:
@@ -419,4 +420,52 @@ def test_an_observer_of_the_wrong_shape_is_reported(store: Store) -> None:
 def test_an_observer_that_does_not_fit_its_spec_is_reported(store: Store) -> None:
     store.save([make_record("pump-7", spec=PlantSpec(n_states=3, n_params=6, dt=0.01))])
     with pytest.raises(StoreError, match=r"plant 'pump-7': field 'observer'.*does not match"):
+        store.load()
+
+
+# --- the drift column and the version-1 → 2 migration -----------------------------------------
+
+
+def test_drift_state_round_trips_bit_identically(store: Store) -> None:
+    drift = {"detector": {"cusum": np.array([0.1, -2.5e-300, np.inf]), "count": 7},
+             "alerts": [{"alert_id": "a-1", "t": 2.5}]}
+    store.save([make_record("with-drift", drift=drift), make_record("without")])
+    loaded = {r.plant_id: r for r in store.load()}
+    assert loaded["without"].drift is None
+    got = loaded["with-drift"].drift
+    assert got is not None
+    assert got["detector"]["count"] == 7
+    assert got["alerts"] == [{"alert_id": "a-1", "t": 2.5}]
+    assert got["detector"]["cusum"].tobytes() == drift["detector"]["cusum"].tobytes()
+
+
+def test_a_version_1_store_is_migrated_and_keeps_its_plants(tmp_path: Path) -> None:
+    path = tmp_path / Store.FILENAME
+    with Store.open(tmp_path) as new:
+        new.save([make_record("old-1")])
+    # Turn it into what wynda with schema version 1 wrote: no drift column.
+    conn = sqlite3.connect(path)
+    conn.execute("ALTER TABLE plants DROP COLUMN drift")
+    conn.execute("PRAGMA user_version = 1")
+    conn.commit()
+    conn.close()
+    with Store.open(tmp_path) as migrated:
+        [record] = migrated.load()
+        assert record.plant_id == "old-1"
+        assert record.drift is None
+        migrated.save([make_record("old-1", drift={"alerts": []})])
+        assert migrated.load()[0].drift == {"alerts": []}
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    conn.close()
+
+
+def test_a_bad_drift_blob_is_reported_with_the_plant(tmp_path: Path) -> None:
+    with Store.open(tmp_path) as store:
+        store.save([make_record("broken")])
+    conn = sqlite3.connect(tmp_path / Store.FILENAME)
+    conn.execute("UPDATE plants SET drift = x'c1'")
+    conn.commit()
+    conn.close()
+    with Store.open(tmp_path) as store, pytest.raises(StoreError, match=r"broken.*drift"):
         store.load()
