@@ -177,8 +177,10 @@ class PublishSettings(BaseModel):
 
 
 class DriftSettings(BaseModel):
-    """Drift detection (see the drift issue): a detector, a threshold in σ units, warm-up and
-    cool-down in samples, and the action taken on an alarm."""
+    """Drift detection (`service.engine.DriftBank`): a detector on the calibrated, windowed
+    score of the innovations, its threshold (σ units; σ·samples for the CUSUM and
+    Page–Hinkley sums), warm-up and cool-down in samples, and the action taken on an alarm
+    (``inflate``: re-open the changed parameters so the observer re-identifies them)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     enabled: Flag = True
@@ -186,7 +188,7 @@ class DriftSettings(BaseModel):
     threshold: Threshold = 8.0
     warmup: SampleCount = 1000
     cooldown: SampleCount = 1000
-    action: Literal["alert", "inflate", "lower_lambda"] = "alert"
+    action: Literal["alert", "inflate", "lower_lambda"] = "inflate"
 
 
 class PlantSpec(Message):

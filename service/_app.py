@@ -353,7 +353,12 @@ class WyndaService:
                         congestion_control=drop)
         for plant_id, fmt, report in out.errors:
             self._put_error(plant_id, report, fmt)
+        for plant_id, fmt, payload in out.alerts:  # rare and important: never dropped
+            session.put(f"{_PLANT_PREFIX}{plant_id}/alert", payload, encoding=_ENCODINGS[fmt],
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+            log.info("drift alert for %s", plant_id)
         self.counters.params += len(out.params)
+        self.counters.alerts += len(out.alerts)
 
     def _put_error(self, plant_id: str, report: ErrorReport, fmt: Format) -> None:
         session = self._outbound

@@ -27,7 +27,11 @@ Ingest of one micro-batch (`Fleet.ingest`):
    are stepped side by side;
 6. publish: a ParamUpdate for every row that is its plant's k-th, 2k-th, … applied sample,
    describing that very sample (with a rate limit: the plant's last due row, at most every
-   1/f s).
+   1/f s);
+7. drift: every applied row goes through the plant's detector (`DriftBank.update`, one
+   compiled loop per group); an alarm or its ``cleared`` follow-up becomes a DriftAlert to
+   publish and to keep in the plant's recent history, and the plant's action (re-open the
+   changed parameters, or lower λθ for a while) is applied to the bank for the next batch.
 """
 
 from __future__ import annotations
@@ -48,16 +52,22 @@ from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import validate_plant_id
 from schemas.library import CandidateLibrary
 from schemas.messages import (
+    DriftAlert,
+    DriftSettings,
     ErrorCode,
     ErrorReport,
     HealthSummary,
     ModelSnapshot,
     ParamUpdate,
     PlantSpec,
+    TermChange,
 )
 from service._store import PlantRecord
 from service.engine import (
     BankStepResult,
+    DriftBank,
+    DriftConfig,
+    DriftEvent,
     NumericalError,
     ObserverBank,
     SnapshotError,
@@ -72,6 +82,7 @@ _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown pla
 _SEQ_HINT_BYTES: Final = 4096  # refused payloads up to this size are parsed for their seq
 _VECTOR_MIN: Final = 8  # fewer single Samples of one layout are decoded one by one
 _ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
+ALERT_HISTORY: Final = 16  # DriftAlerts kept per plant (in its ModelSnapshot and the store)
 
 
 def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAObserver:
@@ -90,6 +101,14 @@ def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAOb
         spec.matrix("R_x"), spec.matrix("R_theta"), x_start, theta0, variant=spec.variant,
         safeguards=spec.safeguards, P_theta_trace_cap=spec.P_theta_trace_cap,
     )
+
+
+def drift_config(settings: DriftSettings) -> DriftConfig:
+    """The engine's detector settings for a spec's DriftSettings (the rest keep the engine's
+    calibrated defaults)."""
+    return DriftConfig(enabled=settings.enabled, detector=settings.detector,
+                       threshold=settings.threshold, warmup=settings.warmup,
+                       cooldown=settings.cooldown, action=settings.action)
 
 
 def error_code(exc: InvalidArgumentError) -> ErrorCode:
@@ -180,6 +199,9 @@ class Plant:
     limiter: _TokenBucket | None = None
     format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
     model_cache: tuple[tuple[object, ...], bytes] | None = None  # see Fleet.model_payload
+    alerts: list[DriftAlert] = field(default_factory=list)  # the last ALERT_HISTORY, oldest first
+    alert_count: int = 0  # alerts ever raised or cleared (changes the model's cache key)
+    open_alert: str | None = None  # the alert_id of an alarm not yet cleared
 
 
 class _Group:
@@ -190,6 +212,7 @@ class _Group:
         self.bank = ObserverBank(n, p, capacity=64)
         self.plants: dict[int, Plant] = {}
         cap = self.bank.capacity
+        self.drift = DriftBank(n, p, cap)
         self.last_seq = np.full(cap, _NO_SEQ, dtype=np.int64)
         self.applied = np.zeros(cap, dtype=np.int64)
         self.duplicates = np.zeros(cap, dtype=np.int64)
@@ -217,6 +240,7 @@ class _Group:
         cap = self.bank.capacity
         if self.last_seq.shape[0] >= cap:
             return
+        self.drift.fit(cap)
         for name in self._ARRAYS:
             old = getattr(self, name)
             new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
@@ -237,15 +261,18 @@ class _Group:
         self.awaiting_x0[slot] = False
         self.posterior[slot] = False
         self.psi_group[slot] = -1
+        self.drift.clear(slot)
 
 
 @dataclass(slots=True)
 class Outgoing:
-    """What one ingest round asks the shell to publish: ParamUpdates as (plant id, format,
-    payload) and ErrorReports as (plant id, format, report), in the plant's format."""
+    """What one ingest round asks the shell to publish: ParamUpdates and DriftAlerts as
+    (plant id, format, payload) and ErrorReports as (plant id, format, report), in the
+    plant's format."""
 
     params: list[tuple[str, Format, bytes]] = field(default_factory=list)
     errors: list[tuple[str, Format, ErrorReport]] = field(default_factory=list)
+    alerts: list[tuple[str, Format, bytes]] = field(default_factory=list)
 
 
 @dataclass(slots=True)
@@ -300,6 +327,7 @@ class _GroupCopy:
     the same for a single plant (slot 0)."""
 
     bank: ObserverBank
+    drift: DriftBank
     last_seq: np.ndarray
     applied: np.ndarray
     duplicates: np.ndarray
@@ -309,12 +337,15 @@ class _GroupCopy:
     @classmethod
     def of(cls, group: _Group, slot: int | None = None) -> _GroupCopy:
         if slot is None:
-            return cls(group.bank.copy(), group.last_seq.copy(), group.applied.copy(),
-                       group.duplicates.copy(), group.gaps.copy(), group.awaiting_x0.copy())
+            return cls(group.bank.copy(), group.drift.copy(), group.last_seq.copy(),
+                       group.applied.copy(), group.duplicates.copy(), group.gaps.copy(),
+                       group.awaiting_x0.copy())
         bank = ObserverBank(group.n, group.p, capacity=1)
         bank.add(group.bank.get(slot))
+        drift = DriftBank(group.n, group.p, 1)
+        drift.restore(0, group.drift.snapshot(slot))
         rows = slice(slot, slot + 1)
-        return cls(bank, group.last_seq[rows].copy(), group.applied[rows].copy(),
+        return cls(bank, drift, group.last_seq[rows].copy(), group.applied[rows].copy(),
                    group.duplicates[rows].copy(), group.gaps[rows].copy(),
                    group.awaiting_x0[rows].copy())
 
@@ -327,6 +358,7 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
     format: Format
     copy: _GroupCopy
     slot: int
+    alerts: tuple[DriftAlert, ...]
 
     def record(self) -> PlantRecord:
         c, slot = self.copy, self.slot
@@ -338,9 +370,11 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
             "rejected": self.rejected,
             "awaiting_x0": int(c.awaiting_x0[slot]),
         }
+        drift = {"detector": c.drift.snapshot(slot),
+                 "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
         return PlantRecord(self.plant_id, self.spec, self.epoch,
                            None if last_seq == _NO_SEQ else last_seq, counters,
-                           c.bank.snapshot(slot), self.format)
+                           c.bank.snapshot(slot), self.format, drift)
 
 
 @dataclass(frozen=True, slots=True)
@@ -453,6 +487,7 @@ class Fleet:
     def _configure_slot(self, plant: Plant) -> None:
         group, slot, spec = plant.group, plant.slot, plant.spec
         group.clear_slot(slot)
+        group.drift.configure(slot, drift_config(spec.drift))
         group.every[slot] = spec.publish.every
         rate = spec.publish.max_rate_hz
         group.min_interval[slot] = 0.0 if rate is None else 1.0 / rate
@@ -489,8 +524,10 @@ class Fleet:
         plant = self.get(plant_id)
         group, slot = plant.group, plant.slot
         group.bank.set(slot, observer_from_spec(plant.spec))
+        group.drift.clear(slot)  # its learned scale and any open alarm belong to the old epoch
         group.awaiting_x0[slot] = plant.spec.x0 is None
         group.posterior[slot] = False
+        plant.open_alert = None
         plant.epoch += 1
         self.dirty.add(plant_id)
         return plant
@@ -524,6 +561,7 @@ class Fleet:
             duplicates=int(group.duplicates[slot]), gaps=int(group.gaps[slot]),
             unrecovered=int(group.gaps[slot]), rejected=plant.rejected,
             health=HealthSummary(ok=health.ok, problems=list(health.problems)[:64]),
+            alerts=list(plant.alerts),
         )
 
     def model_payload(self, plant_id: str, fmt: Format) -> bytes:
@@ -533,7 +571,8 @@ class Fleet:
         plant = self.get(plant_id)
         group, slot = plant.group, plant.slot
         key = (fmt, plant.epoch, int(group.applied[slot]), int(group.duplicates[slot]),
-               int(group.gaps[slot]), plant.rejected, int(group.last_seq[slot]))
+               int(group.gaps[slot]), plant.rejected, int(group.last_seq[slot]),
+               plant.alert_count)
         cached = plant.model_cache
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -555,7 +594,8 @@ class Fleet:
                 self.dirty.discard(one.plant_id)
                 one.group.dirty[one.slot] = False
             return Checkpoint([_Entry(one.plant_id, one.spec, one.epoch, one.rejected,
-                                      one.format, _GroupCopy.of(one.group, one.slot), 0)
+                                      one.format, _GroupCopy.of(one.group, one.slot), 0,
+                                      tuple(one.alerts))
                                for one in chosen])
         for plant_id in self.dirty:  # registry changes join the stepped plants' flags
             plant = self.plants.get(plant_id)
@@ -575,7 +615,8 @@ class Fleet:
                 plant = plants.get(slot)
                 if plant is not None:
                     entries.append(_Entry(plant.plant_id, plant.spec, plant.epoch,
-                                          plant.rejected, plant.format, copy, slot))
+                                          plant.rejected, plant.format, copy, slot,
+                                          tuple(plant.alerts)))
         return Checkpoint(entries)
 
     def restore(self, record: PlantRecord) -> Plant:
@@ -586,6 +627,8 @@ class Fleet:
         group, slot = plant.group, plant.slot
         try:
             group.bank.set(slot, WyNDAObserver.from_snapshot(record.observer))
+            if record.drift is not None:
+                self._restore_drift(plant, record.drift)
         except (SnapshotError, InvalidArgumentError):
             self._remove(plant)
             raise
@@ -598,6 +641,21 @@ class Fleet:
         plant.rejected = counters.get("rejected", 0)
         self.dirty.discard(record.plant_id)
         return plant
+
+    @staticmethod
+    def _restore_drift(plant: Plant, data: object) -> None:
+        if not isinstance(data, dict) or set(data) != {"detector", "alerts"} or not isinstance(
+                data["alerts"], list):
+            raise SnapshotError("drift", "expected {'detector': …, 'alerts': [...]}")
+        plant.group.drift.restore(plant.slot, data["detector"])
+        try:
+            alerts = [DriftAlert.model_validate(item) for item in data["alerts"]]
+        except ValueError as exc:
+            raise SnapshotError("drift.alerts", str(exc)[:200]) from None
+        plant.alerts = alerts[-ALERT_HISTORY:]
+        plant.alert_count = len(plant.alerts)
+        open_alarm = alerts[-1] if alerts and not alerts[-1].cleared else None
+        plant.open_alert = None if open_alarm is None else open_alarm.alert_id
 
     # --- errors -----------------------------------------------------------------------------
 
@@ -808,9 +866,38 @@ class Fleet:
         group.t[s_last] = t[last]
         group.last_seq[s_last] = seq[last]
         self._schedule(group, slots, seq, t, ok_rows, step, now, result.out)
+        for event in group.drift.update(group.bank, slots, step, seq, t, Y, Psi):
+            self._alert(group.plants[event.slot], event, result.out)
         np.add.at(group.applied, done, 1)
         group.dirty[done] = True
         result.applied += int(done.shape[0])
+
+    def _alert(self, plant: Plant, event: DriftEvent, out: Outgoing) -> None:
+        """A detector event as the DriftAlert to publish and keep (PROTOCOL.md DriftAlert)."""
+        lib = plant.spec.library
+        names = lib.qualified_names if lib is not None else tuple(
+            f"theta[{i}]" for i in range(plant.spec.p))
+        changed = set(event.changed.tolist())
+        big = np.finfo(np.float64).max
+        changes = [TermChange(term=names[j], index=j, before=float(event.theta_before[j]),
+                              now=float(event.theta_now[j]),
+                              delta_sigma=float(np.clip(event.delta_sigma[j], -big, big)))
+                   for j in event.order.tolist() if j in changed]
+        if event.kind == "alarm" or plant.open_alert is None:
+            plant.open_alert = f"{plant.plant_id}/{plant.epoch}/{event.seq}"
+        alert = DriftAlert(
+            alert_id=plant.open_alert, plant_id=plant.plant_id, epoch=plant.epoch,
+            seq=event.seq, t=event.t, change_seq=max(event.change_seq, 0),
+            change_t=event.change_t, detector=event.detector, statistic=event.statistic,
+            threshold=event.threshold, theta_before=event.theta_before,
+            theta_now=event.theta_now, changes=changes, action=event.action,
+            cleared=event.kind == "cleared")
+        if alert.cleared:
+            plant.open_alert = None
+        plant.alerts = [*plant.alerts[-(ALERT_HISTORY - 1):], alert]
+        plant.alert_count += 1
+        self.dirty.add(plant.plant_id)
+        out.alerts.append((plant.plant_id, plant.format, codec.encode(alert, plant.format)))
 
     @staticmethod
     def _device_psi(rows: _Rows, total: int, n: int, p: int, source: np.ndarray

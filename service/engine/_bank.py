@@ -25,7 +25,7 @@ from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError
-from service.engine._layout import CFG_SAFEGUARDS, Layout, layout
+from service.engine._layout import CFG_LAMBDA_THETA, CFG_SAFEGUARDS, CFG_TRACE_CAP, Layout, layout
 from service.engine._observer import WyNDAObserver, snapshot_of_rows, status_error
 from service.engine._reference import step_plain
 
@@ -307,3 +307,63 @@ class ObserverBank:
         status = np.empty(m, dtype=np.int64)
         self._step_into(slot_array, Y_arr, Psi_arr, outs, status)
         return self._result(slot_array, Y_arr, Psi_arr, outs, status)
+
+    # --- re-adaptation hooks (used by the drift actions of `_drift.py`) ----------------------
+
+    def lambda_theta(self, slot: int) -> float:
+        """The λθ the plant in `slot` is currently stepped with."""
+        slot = self._check_slot(slot)
+        return float(self._configs[slot, CFG_LAMBDA_THETA])
+
+    def set_lambda_theta(self, slot: int, value: float) -> None:
+        """Change the plant's λθ in place (a temporary faster forgetting, then back)."""
+        slot = self._check_slot(slot)
+        if isinstance(value, bool) or not isinstance(value, int | float | np.floating) or not (
+            0.0 < float(value) <= 1.0
+        ):
+            raise InvalidArgumentError("value", "a forgetting factor in (0, 1]", repr(value))
+        self._configs[slot, CFG_LAMBDA_THETA] = float(value)
+
+    def reopen(self, slot: int, params: Sequence[int] | np.ndarray, variance: float | None,
+               state_variance: float, y: np.ndarray, x_hat: np.ndarray) -> None:
+        """Re-open the identification of θ[params] after a detected change.
+
+        Pθ's rows and columns `params` are zeroed (their old cross-covariances describe the
+        old plant) and their diagonal set to `variance` (None: trace cap / p, the prior level
+        of a default Pθ0 = c·I), never beyond the trace cap; the other directions keep what
+        they learned. The sensitivity Γ, which carries the old plant's history, is reset to
+        0, Px to ``state_variance``·I, and the prior is re-anchored on the last measurement,
+        x̂⁻ ← x̂⁻ + (y − x̂). Restarting only the changed directions is what makes re-adaptation
+        fast: re-opening every direction makes the observer re-learn all p at once.
+        """
+        slot = self._check_slot(slot)
+        lay = self._layout
+        n, p = lay.n, lay.p
+        idx = np.asarray(params)
+        if idx.ndim != 1 or idx.size == 0 or idx.dtype.kind not in "iu" or (
+                idx.min() < 0 or idx.max() >= p):
+            raise InvalidArgumentError("params", f"a non-empty 1-D array of indices < {p}",
+                                       f"{idx!r}"[:120])
+        if not (isinstance(state_variance, int | float) and state_variance > 0.0
+                and np.isfinite(state_variance)):
+            raise InvalidArgumentError("state_variance", "a finite number > 0",
+                                       repr(state_variance))
+        y_arr = as_array(y, "y", (n,))
+        x_arr = as_array(x_hat, "x_hat", (n,))
+        if not (np.isfinite(y_arr).all() and np.isfinite(x_arr).all()):
+            raise InvalidArgumentError("y, x_hat", "finite values", "a non-finite value")
+        row = self._states[slot]
+        P = row[lay.s_P_theta : lay.s_P_theta + p * p].reshape(p, p).copy()
+        cap = float(self._configs[slot, CFG_TRACE_CAP])
+        level = cap / p if variance is None else float(variance)
+        if not (level > 0.0 and np.isfinite(level)):
+            raise InvalidArgumentError("variance", "a finite number > 0 or None", repr(variance))
+        P[idx, :] = 0.0
+        P[:, idx] = 0.0
+        room = cap - float(np.trace(P))
+        level = min(level, max(room, 0.0) / idx.size)
+        P[idx, idx] = level
+        row[lay.s_P_theta : lay.s_P_theta + p * p] = P.ravel()
+        row[lay.s_Gamma : lay.s_Gamma + n * p] = 0.0
+        row[lay.s_P_x : lay.s_P_x + n * n] = (state_variance * np.eye(n)).ravel()
+        row[lay.s_x_prior : lay.s_x_prior + n] += y_arr - x_arr

@@ -1,0 +1,185 @@
+"""Drift-detection harness: alarm latency, re-adaptation and false alarms (issue 6).
+
+    python bench/drift.py            # full: 10 seeds x 60 s per system, noise 0.05 and 0.1
+    python bench/drift.py --quick    # 3 seeds x 10 s, for smoke runs
+
+Every run goes through the service's path: an `ObserverBank` (one plant per seed) stepped in
+micro-batches of `--chunk` samples by `step_rounds`, then `DriftBank.update` on the results, so
+an action decided in one micro-batch takes effect from the next. Observer settings are the
+author's (benchmarks.md §2): λx 0.995, λθ 0.999, Rx = Rθ = I, Px0 = 0.1 I, Pθ0 = 0.1/dt² I
+(Ψ = dt·φ), θ0 = 0, x̂0 = x(0). The drifting-MSD baseline is an exponentially weighted RLS
+(forgetting 0.998) on finite differences (y[k+1] − y[k])/dt regressed on the same φ(y, u).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from client.systems import SYSTEMS, BenchmarkSystem, Trajectory, drifting_msd
+from service.engine import DriftBank, DriftConfig, DriftEvent, ObserverBank, WyNDAObserver
+
+
+def author_observer(traj: Trajectory, lambda_theta: float = 0.999) -> WyNDAObserver:
+    lib = traj.library
+    n, p, dt = lib.n_states, lib.n_params, traj.dt
+    return WyNDAObserver(n, p, 0.995, lambda_theta, 0.1 * np.eye(n), 0.1 / dt**2 * np.eye(p),
+                         np.eye(n), np.eye(n), traj.x[0], np.zeros(p))
+
+
+def psi_of(traj: Trajectory) -> np.ndarray:
+    u = traj.u if traj.u.shape[1] else None
+    return traj.library.psi_batch(traj.y, u, dt=traj.dt)
+
+
+@dataclass
+class FleetRun:
+    theta: np.ndarray  # (plants, N, p)
+    events: list[list[DriftEvent]]  # per plant
+
+
+def run_fleet(trajs: list[Trajectory], config: DriftConfig, chunk: int = 10,
+              record_theta: bool = True) -> FleetRun:
+    """Identify every trajectory as one plant of one bank, in micro-batches of `chunk`."""
+    lib = trajs[0].library
+    n, p = lib.n_states, lib.n_params
+    for traj in trajs:
+        if np.any(traj.feedforward != 0.0):
+            raise ValueError("a trajectory with feed-forward needs inject_feedforward per "
+                             "step; the benchmark settings have none")
+    B = len(trajs)
+    bank = ObserverBank(n, p, capacity=B)
+    drift = DriftBank(n, p, capacity=B)
+    slots = np.array([bank.add(author_observer(tr)) for tr in trajs], dtype=np.int64)
+    for s in slots.tolist():
+        drift.configure(s, config)
+    N = trajs[0].n_steps
+    Y = np.stack([tr.y for tr in trajs], axis=1)  # (N, B, n)
+    Psi = np.stack([psi_of(tr) for tr in trajs], axis=1)  # (N, B, n, p)
+    t = trajs[0].t
+    theta = np.empty((B, N, p)) if record_theta else np.empty((B, 0, p))
+    events: list[list[DriftEvent]] = [[] for _ in range(B)]
+    index = {int(s): i for i, s in enumerate(slots.tolist())}
+    for a in range(0, N, chunk):
+        b = min(N, a + chunk)
+        k = b - a
+        rows_slots = np.tile(slots, k)
+        rows_Y = Y[a:b].reshape(k * B, n)
+        rows_Psi = Psi[a:b].reshape(k * B, n, p)
+        bounds = np.arange(0, k * B + 1, B)
+        step = bank.step_rounds(rows_slots, rows_Y, rows_Psi, bounds)
+        seq = np.repeat(np.arange(a, b), B)
+        for ev in drift.update(bank, rows_slots, step, seq, t[seq], rows_Y, rows_Psi):
+            events[index[ev.slot]].append(ev)
+        if record_theta:
+            theta[:, a:b] = step.theta_hat.reshape(k, B, p).transpose(1, 0, 2)
+    return FleetRun(theta, events)
+
+
+def ew_rls(traj: Trajectory, forgetting: float = 0.998) -> np.ndarray:
+    """θ̂ (N, p) of an exponentially weighted RLS per equation on finite differences."""
+    lib = traj.library
+    u = traj.u if traj.u.shape[1] else None
+    Phi = lib.features(traj.y, u)
+    dY = np.diff(traj.y, axis=0) / traj.dt
+    N, p = Phi.shape
+    out = np.zeros((N, p))
+    for i, sl in enumerate(lib.slices):
+        cols = Phi[:, sl]
+        q = cols.shape[1]
+        th = np.zeros(q)
+        P = 1e4 * np.eye(q)
+        for k in range(N - 1):
+            f = cols[k]
+            Pf = P @ f
+            g = Pf / (forgetting + f @ Pf)
+            th = th + g * (dY[k, i] - f @ th)
+            P = (P - np.outer(g, Pf)) / forgetting
+            P = 0.5 * (P + P.T)
+            out[k + 1, sl] = th
+    return out
+
+
+def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) -> list[str]:
+    system = drifting_msd()
+    trajs = [system.simulate(seed=s, noise_std=noise) for s in seeds]
+    run = run_fleet(trajs, config, chunk)
+    names = system.library.qualified_names
+    j = names.index("x2':x1")
+    k_change = system.switch_step(trajs[0].t)
+    dt = system.dt
+    lines = []
+    for i, (traj, events) in enumerate(zip(trajs, run.events, strict=True)):
+        k_hat = -run.theta[i, :, j]
+        alarms = [e for e in events if e.kind == "alarm" and e.seq >= k_change]
+        early = [e for e in events if e.kind == "alarm" and e.seq < k_change]
+        cleared = [e for e in events if e.kind == "cleared" and e.seq >= k_change]
+        latency = (alarms[0].seq - k_change) * dt * 1e3 if alarms else float("nan")
+        bad = np.flatnonzero(np.abs(k_hat[k_change:] - 40.0) > 5.0)
+        within = (bad[-1] + 1) * dt * 1e3 if bad.size else 0.0
+        rls = -ew_rls(traj)[:, j]
+        truth = -traj.theta[:, j]
+        rmse = float(np.sqrt(np.mean((k_hat - truth) ** 2)))
+        rmse_rls = float(np.sqrt(np.mean((rls - truth) ** 2)))
+        top_alarm = names[alarms[0].order[0]] if alarms else "-"
+        top_clear = names[cleared[0].order[0]] if cleared else "-"
+        change = (alarms[0].change_seq - k_change) * dt * 1e3 if alarms else float("nan")
+        lines.append(
+            f"{seeds[i]:>4} {latency:8.0f} {change:9.0f} {within:9.0f} {rmse:8.2f} "
+            f"{rmse_rls:8.2f} {top_alarm:>9} {top_clear:>9} {len(early):>6}")
+    return lines
+
+
+def false_alarm_case(system: BenchmarkSystem, seeds: list[int], seconds: float, noise: float,
+                     chunk: int, config: DriftConfig) -> tuple[int, float, float]:
+    """(alarms, alarms per plant-hour, max statistic) over stationary runs."""
+    if system.name == "drifting_msd":
+        system = drifting_msd(k_after=84.0, horizon=seconds)
+    N = round(seconds / system.dt)
+    trajs = [system.simulate(n_steps=N, seed=s, noise_std=noise) for s in seeds]
+    run = run_fleet(trajs, config, chunk, record_theta=False)
+    alarms = sum(1 for ev in run.events for e in ev if e.kind == "alarm")
+    hours = len(seeds) * N * system.dt / 3600.0
+    return alarms, alarms / hours, float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="3 seeds, 10 s stationary runs")
+    parser.add_argument("--chunk", type=int, default=10, help="micro-batch size (samples)")
+    parser.add_argument("--detector", default=None, help="cusum | page_hinkley | glr (default all)")
+    parser.add_argument("--seconds", type=float, default=None)
+    parser.add_argument("--seeds", type=int, default=None)
+    args = parser.parse_args(argv)
+    seeds = list(range(args.seeds or (3 if args.quick else 10)))
+    seconds = args.seconds or (10.0 if args.quick else 60.0)
+    detectors = [args.detector] if args.detector else ["cusum", "page_hinkley", "glr"]
+    for det in detectors:
+        config = replace(DriftConfig(), detector=det)  # type: ignore[arg-type]
+        print(f"\n== drifting MSD, noise 0.05, detector {det}, action inflate, chunk {args.chunk}")
+        print("seed  alarm_ms change_ms within5_ms  k_rmse  rls_rmse top@alarm top@clear early")
+        started = time.perf_counter()
+        for line in drift_case(seeds, 0.05, args.chunk, config):
+            print(line)
+        print(f"({time.perf_counter() - started:.1f} s)")
+        print(f"\n== false alarms, stationary, {len(seeds)} seeds x {seconds:g} s, "
+              f"detector {det}")
+        print(f"{'system':<16} {'alarms@0.05':>11} {'per h':>7} {'alarms@0.1':>10} {'per h':>7}")
+        for name, system in SYSTEMS.items():
+            started = time.perf_counter()
+            a1, r1, _ = false_alarm_case(system, seeds, seconds, 0.05, args.chunk, config)
+            a2, r2, _ = false_alarm_case(system, seeds, seconds, 0.1, args.chunk, config)
+            print(f"{name:<16} {a1:>11} {r1:>7.2f} {a2:>10} {r2:>7.2f}"
+                  f"   ({time.perf_counter() - started:.1f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

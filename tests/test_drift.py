@@ -1,0 +1,330 @@
+"""Drift detection in the engine: a conformance suite run on every detector, the drifting-MSD
+acceptance (alarm latency, re-adaptation, the named term) and cheap false-alarm checks.
+
+The runs go through the service's path: an ObserverBank stepped in micro-batches of 10 samples
+by `step_rounds`, then `DriftBank.update` (bench/drift.py does the same at full length).
+Observer settings are the author's (benchmarks.md §2) with Ψ = dt·φ and Pθ0 = 0.1/dt² I.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from client.systems import Trajectory, drifting_msd, get_system
+from schemas.errors import InvalidArgumentError
+from service.engine import (
+    DETECTORS,
+    DriftBank,
+    DriftConfig,
+    DriftEvent,
+    ObserverBank,
+    SnapshotError,
+    WyNDAObserver,
+)
+
+
+def plain(snapshot: dict[str, Any]) -> dict[str, Any]:
+    """A detector snapshot with its state array as a list (comparable with ==, JSON-able)."""
+    return {**snapshot, "state": snapshot["state"].tolist()}
+
+
+def author_observer(traj: Trajectory) -> WyNDAObserver:
+    lib = traj.library
+    n, p, dt = lib.n_states, lib.n_params, traj.dt
+    return WyNDAObserver(n, p, 0.995, 0.999, 0.1 * np.eye(n), 0.1 / dt**2 * np.eye(p),
+                         np.eye(n), np.eye(n), traj.x[0], np.zeros(p))
+
+
+def psi_of(traj: Trajectory) -> np.ndarray:
+    u = traj.u if traj.u.shape[1] else None
+    return traj.library.psi_batch(traj.y, u, dt=traj.dt)
+
+
+class Fleet:
+    """One plant per trajectory in one bank, fed in micro-batches (the service's path)."""
+
+    def __init__(self, trajs: list[Trajectory], config: DriftConfig) -> None:
+        # The benchmark settings carry no feed-forward (the MSD's force is in the library).
+        assert all(not np.any(tr.feedforward) for tr in trajs)
+        lib = trajs[0].library
+        self.n, self.p, self.B = lib.n_states, lib.n_params, len(trajs)
+        self.bank = ObserverBank(self.n, self.p, capacity=self.B)
+        self.drift = DriftBank(self.n, self.p, capacity=self.B)
+        self.slots = np.array([self.bank.add(author_observer(tr)) for tr in trajs])
+        for s in self.slots.tolist():
+            self.drift.configure(s, config)
+        self.Y = np.stack([tr.y for tr in trajs], axis=1)
+        self.Psi = np.stack([psi_of(tr) for tr in trajs], axis=1)
+        self.t = trajs[0].t
+        self.events: list[list[DriftEvent]] = [[] for _ in trajs]
+        self.theta = np.zeros((self.B, trajs[0].n_steps, self.p))
+        self.k = 0
+
+    def run(self, until: int, chunk: int = 10) -> None:
+        B, n, p = self.B, self.n, self.p
+        for a in range(self.k, until, chunk):
+            b = min(until, a + chunk)
+            m = b - a
+            slots = np.tile(self.slots, m)
+            Y = self.Y[a:b].reshape(m * B, n)
+            Psi = self.Psi[a:b].reshape(m * B, n, p)
+            step = self.bank.step_rounds(slots, Y, Psi, np.arange(0, m * B + 1, B))
+            seq = np.repeat(np.arange(a, b), B)
+            for ev in self.drift.update(self.bank, slots, step, seq, self.t[seq], Y, Psi):
+                self.events[list(self.slots).index(ev.slot)].append(ev)
+            self.theta[:, a:b] = step.theta_hat.reshape(m, B, p).transpose(1, 0, 2)
+        self.k = until
+
+
+def alarms(events: list[DriftEvent]) -> list[DriftEvent]:
+    return [e for e in events if e.kind == "alarm"]
+
+
+# --- conformance: every detector ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def drift_traj() -> Trajectory:
+    return drifting_msd().simulate(n_steps=3200, seed=11, noise_std=0.05)
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_deterministic_under_a_seed(detector: str, drift_traj: Trajectory) -> None:
+    config = DriftConfig(detector=detector)  # type: ignore[arg-type]
+    runs = []
+    for _ in range(2):
+        fleet = Fleet([drift_traj], config)
+        fleet.run(3200)
+        runs.append(fleet)
+    a, b = runs
+    assert np.array_equal(a.theta, b.theta)
+    assert [(e.kind, e.seq, e.statistic) for e in a.events[0]] == [
+        (e.kind, e.seq, e.statistic) for e in b.events[0]]
+    assert alarms(a.events[0]), "the change must be detected"
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_snapshot_round_trip_is_bit_exact(detector: str, drift_traj: Trajectory) -> None:
+    config = DriftConfig(detector=detector)  # type: ignore[arg-type]
+    fleet = Fleet([drift_traj], config)
+    fleet.run(2400)
+    slot = int(fleet.slots[0])
+    data = json.loads(json.dumps(plain(fleet.drift.snapshot(slot))))  # plain data survives JSON
+    twin = Fleet([drift_traj], config)
+    twin.bank.set(slot, fleet.bank.get(slot))
+    twin.k = 2400
+    twin.drift.restore(slot, data)
+    assert plain(twin.drift.snapshot(slot)) == plain(fleet.drift.snapshot(slot))
+    fleet.run(3200)
+    twin.run(3200)
+    assert np.array_equal(fleet.theta[:, 2400:], twin.theta[:, 2400:])
+    assert [(e.kind, e.seq, e.statistic) for e in fleet.events[0]] == [
+        (e.kind, e.seq, e.statistic) for e in twin.events[0]]
+    assert plain(fleet.drift.snapshot(slot)) == plain(twin.drift.snapshot(slot))
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_update_does_not_mutate_its_inputs(detector: str, drift_traj: Trajectory) -> None:
+    fleet = Fleet([drift_traj], DriftConfig(detector=detector))  # type: ignore[arg-type]
+    fleet.run(1200)
+    slots = fleet.slots.copy()
+    Y, Psi = fleet.Y[1200:1201, 0].copy(), fleet.Psi[1200:1201, 0].copy()
+    step = fleet.bank.step(slots, Y, Psi)
+    saved = {name: np.array(getattr(step, name)) for name in ("innovation", "Gamma", "K_x",
+                                                               "theta_hat", "x_hat")}
+    seq, t = np.array([1200]), np.array([1.2])
+    copies = (slots.copy(), Y.copy(), Psi.copy(), seq.copy(), t.copy())
+    fleet.drift.update(fleet.bank, slots, step, seq, t, Y, Psi)
+    for before, after in zip(copies, (slots, Y, Psi, seq, t), strict=True):
+        assert np.array_equal(before, after)
+    for name, value in saved.items():
+        assert np.array_equal(value, getattr(step, name), equal_nan=True)
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_clear_resets_to_a_fresh_detector(detector: str, drift_traj: Trajectory) -> None:
+    config = DriftConfig(detector=detector)  # type: ignore[arg-type]
+    fleet = Fleet([drift_traj], config)
+    fleet.run(1500)
+    slot = int(fleet.slots[0])
+    fresh = DriftBank(fleet.n, fleet.p, capacity=1)
+    fresh.configure(0, config)
+    assert plain(fleet.drift.snapshot(slot))["state"] != plain(fresh.snapshot(0))["state"]
+    fleet.drift.clear(slot)
+    assert plain(fleet.drift.snapshot(slot)) == plain(fresh.snapshot(0))
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_warmup_and_cooldown_hold_alarms_back(detector: str, drift_traj: Trajectory) -> None:
+    # A warm-up past the change: no alarm may come before it ends.
+    config = DriftConfig(detector=detector, warmup=2700)  # type: ignore[arg-type]
+    fleet = Fleet([drift_traj], config)
+    fleet.run(3200)
+    assert all(e.seq > 2700 for e in alarms(fleet.events[0]))
+    # Alert only, short cooldown vs. long cooldown: alarms are at least `cooldown` apart.
+    for cooldown in (50, 400):
+        cfg = DriftConfig(detector=detector, action="alert", cooldown=cooldown)  # type: ignore[arg-type]
+        fleet = Fleet([drift_traj], cfg)
+        fleet.run(3200)
+        seqs = [e.seq for e in alarms(fleet.events[0])]
+        assert seqs, cooldown
+        assert all(b - a > cooldown for a, b in itertools.pairwise(seqs))
+
+
+def test_bad_arguments_are_refused_without_state_change(drift_traj: Trajectory) -> None:
+    fleet = Fleet([drift_traj], DriftConfig())
+    fleet.run(100)
+    slot = int(fleet.slots[0])
+    before = plain(fleet.drift.snapshot(slot))
+    step = fleet.bank.step(fleet.slots, fleet.Y[100, :1], fleet.Psi[100, :1])
+    with pytest.raises(InvalidArgumentError):
+        fleet.drift.update(fleet.bank, fleet.slots, step, np.array([1.5]), np.array([0.1]),
+                           fleet.Y[100, :1], fleet.Psi[100, :1])
+    with pytest.raises(InvalidArgumentError):
+        fleet.drift.update(fleet.bank, fleet.slots, step, np.array([100]), np.array([0.1]),
+                           fleet.Y[100, :1], fleet.Psi[100, :1, :, :3])
+    with pytest.raises(InvalidArgumentError):
+        fleet.drift.configure(slot, "cusum")  # type: ignore[arg-type]
+    with pytest.raises(InvalidArgumentError):
+        fleet.drift.snapshot(99)
+    for bad in ({"detector": "ewma"}, {"window": 0}, {"threshold": -1.0}, {"action": "x"},
+                {"lambda_low": 1.5}):
+        with pytest.raises(InvalidArgumentError):
+            DriftConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(SnapshotError):
+        fleet.drift.restore(slot, {**before, "state": before["state"][:-1]})
+    assert plain(fleet.drift.snapshot(slot)) == before
+
+
+def test_fit_grows_and_keeps_state(drift_traj: Trajectory) -> None:
+    fleet = Fleet([drift_traj], DriftConfig())
+    fleet.run(300)
+    before = plain(fleet.drift.snapshot(0))
+    fleet.drift.fit(64)
+    assert fleet.drift.capacity == 64
+    assert plain(fleet.drift.snapshot(0)) == before
+    assert fleet.drift.config(63) is None
+
+
+# --- acceptance: the drifting MSD --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def msd_fleet() -> tuple[Fleet, list[Trajectory]]:
+    system = drifting_msd()
+    trajs = [system.simulate(seed=s, noise_std=0.05) for s in (0, 1, 2)]
+    fleet = Fleet(trajs, DriftConfig())
+    fleet.run(trajs[0].n_steps)
+    return fleet, trajs
+
+
+def test_msd_alarm_within_100_ms_naming_the_stiffness(
+        msd_fleet: tuple[Fleet, list[Trajectory]]) -> None:
+    fleet, trajs = msd_fleet
+    names = trajs[0].library.qualified_names
+    k_change = drifting_msd().switch_step(trajs[0].t)
+    for events in fleet.events:
+        found = alarms(events)
+        assert len(found) == 1, [(e.seq, e.statistic) for e in found]  # and none before
+        alarm = found[0]
+        assert 0 <= alarm.seq - k_change <= 100
+        assert abs(alarm.change_seq - k_change) <= 50
+        assert alarm.statistic > alarm.threshold
+        assert names[alarm.order[0]] == "x2':x1"
+        assert names.index("x2':x1") in alarm.changed.tolist()
+        cleared = [e for e in events if e.kind == "cleared"]
+        assert cleared
+        assert cleared[0].seq > alarm.seq
+        assert names[cleared[0].order[0]] == "x2':x1"
+        # Δ in σ units has the sign of the change: −k rose from −84 to −40.
+        assert cleared[0].delta_sigma[names.index("x2':x1")] > 0.0
+
+
+def test_msd_k_within_5_of_40_within_300_ms_and_staying(
+        msd_fleet: tuple[Fleet, list[Trajectory]]) -> None:
+    fleet, trajs = msd_fleet
+    j = trajs[0].library.qualified_names.index("x2':x1")
+    k_change = drifting_msd().switch_step(trajs[0].t)
+    for i in range(len(trajs)):
+        k_hat = -fleet.theta[i, k_change + 300 :, j]
+        assert np.all(np.abs(k_hat - 40.0) <= 5.0), float(np.max(np.abs(k_hat - 40.0)))
+
+
+def test_msd_k_rmse_below_ew_rls(msd_fleet: tuple[Fleet, list[Trajectory]]) -> None:
+    fleet, trajs = msd_fleet
+    lib = trajs[0].library
+    j = lib.qualified_names.index("x2':x1")
+    eq = int(lib.eq_of_param[j]) if hasattr(lib, "eq_of_param") else 1
+    sl = lib.slices[eq]
+    for i, traj in enumerate(trajs):
+        Phi = lib.features(traj.y, traj.u)[:, sl]
+        dY = np.diff(traj.y[:, eq]) / traj.dt
+        q = Phi.shape[1]
+        th, P, lam = np.zeros(q), 1e4 * np.eye(q), 0.998
+        est = np.zeros(traj.n_steps)
+        for k in range(traj.n_steps - 1):
+            f = Phi[k]
+            Pf = P @ f
+            g = Pf / (lam + f @ Pf)
+            th = th + g * (dY[k] - f @ th)
+            P = (P - np.outer(g, Pf)) / lam
+            est[k + 1] = th[j - int(sl.start or 0)]
+        truth = traj.theta[:, j]
+        rmse = np.sqrt(np.mean((fleet.theta[i, :, j] - truth) ** 2))
+        rmse_rls = np.sqrt(np.mean((est - truth) ** 2))
+        assert rmse < rmse_rls, (rmse, rmse_rls)
+
+
+def test_micro_batch_size_does_not_change_the_outcome() -> None:
+    traj = drifting_msd().simulate(n_steps=3000, seed=5, noise_std=0.05)
+    results = []
+    for chunk in (1, 10):
+        fleet = Fleet([traj], DriftConfig())
+        fleet.run(3000, chunk=chunk)
+        results.append((alarms(fleet.events[0]), fleet.theta[0, -1]))
+    (a1, th1), (a10, th10) = results
+    assert len(a1) == len(a10) == 1
+    assert abs(a1[0].seq - a10[0].seq) == 0  # detection is per row, independent of batching
+    j = traj.library.qualified_names.index("x2':x1")
+    assert abs(th1[j] - th10[j]) < 5.0
+
+
+def test_alert_only_leaves_the_observer_alone(drift_traj: Trajectory) -> None:
+    plain = Fleet([drift_traj], DriftConfig(enabled=False))
+    alert = Fleet([drift_traj], DriftConfig(action="alert"))
+    plain.run(3200)
+    alert.run(3200)
+    assert alarms(alert.events[0])
+    assert not plain.events[0]
+    assert np.array_equal(plain.theta, alert.theta)
+
+
+def test_lower_lambda_is_temporary(drift_traj: Trajectory) -> None:
+    fleet = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
+    slot = int(fleet.slots[0])
+    fleet.run(3200)
+    alarm = alarms(fleet.events[0])[0]
+    assert alarm.action == "lower_lambda"
+    assert fleet.bank.lambda_theta(slot) == 0.999  # restored after the hold
+    fleet2 = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
+    fleet2.run(alarm.seq + 20)
+    assert fleet2.bank.lambda_theta(slot) == 0.99
+
+
+# --- never cry wolf (cheap version; bench/drift.py runs 10 seeds x 60 s on all eight) ----------
+
+
+@pytest.mark.parametrize("name", ["msd", "lorenz", "van_der_pol", "dc_motor", "drifting_msd"])
+def test_no_false_alarm_on_stationary_runs(name: str) -> None:
+    system = get_system(name) if name != "drifting_msd" else drifting_msd(k_after=84.0)
+    n_steps = 8000 if system.dt >= 1e-3 else 20000
+    trajs = [system.simulate(n_steps=n_steps, seed=s, noise_std=0.05) for s in (21, 22)]
+    fleet = Fleet(trajs, DriftConfig())
+    fleet.run(n_steps)
+    assert not any(alarms(ev) for ev in fleet.events), [
+        [(e.seq, e.statistic) for e in ev] for ev in fleet.events]
