@@ -7,8 +7,10 @@ Every run goes through the service's path: an `ObserverBank` (one plant per seed
 micro-batches of `--chunk` samples by `step_rounds`, then `DriftBank.update` on the results, so
 an action decided in one micro-batch takes effect from the next. Observer settings are the
 author's (benchmarks.md §2): λx 0.995, λθ 0.999, Rx = Rθ = I, Px0 = 0.1 I, Pθ0 = 0.1/dt² I
-(Ψ = dt·φ), θ0 = 0, x̂0 = x(0). The drifting-MSD baseline is an exponentially weighted RLS
-(forgetting 0.998) on finite differences (y[k+1] − y[k])/dt regressed on the same φ(y, u).
+(Ψ = dt·φ), θ0 = 0, x̂0 = x(0). The drifting-MSD baselines are exponentially weighted RLS
+(forgetting 0.998) on finite differences (y[k+1] − y[k])/dt, regressed on the same φ(y, u) as
+the observer (``rls_rmse``) and on the true structure x1, x2, u of the spring's equation
+(``rls_phys``, the baseline of benchmarks.md §2), on the same data in the same run.
 """
 
 from __future__ import annotations
@@ -83,28 +85,42 @@ def run_fleet(trajs: list[Trajectory], config: DriftConfig, chunk: int = 10,
     return FleetRun(theta, events)
 
 
+def _ew_rls(F: np.ndarray, d: np.ndarray, forgetting: float) -> np.ndarray:
+    """θ̂ after each sample of an exponentially weighted RLS of d[k] on F[k] (P0 = 10⁴ I)."""
+    N, q = F.shape
+    th = np.zeros(q)
+    P = 1e4 * np.eye(q)
+    out = np.zeros((N + 1, q))
+    for k in range(N):
+        f = F[k]
+        Pf = P @ f
+        g = Pf / (forgetting + f @ Pf)
+        th = th + g * (d[k] - f @ th)
+        P = (P - np.outer(g, Pf)) / forgetting
+        P = 0.5 * (P + P.T)
+        out[k + 1] = th
+    return out
+
+
 def ew_rls(traj: Trajectory, forgetting: float = 0.998) -> np.ndarray:
-    """θ̂ (N, p) of an exponentially weighted RLS per equation on finite differences."""
+    """θ̂ (N, p) of an exponentially weighted RLS per equation on finite differences
+    (y[k+1] − y[k])/dt, regressed on the same library as the observer's."""
     lib = traj.library
     u = traj.u if traj.u.shape[1] else None
     Phi = lib.features(traj.y, u)
     dY = np.diff(traj.y, axis=0) / traj.dt
-    N, p = Phi.shape
-    out = np.zeros((N, p))
+    out = np.zeros(Phi.shape)
     for i, sl in enumerate(lib.slices):
-        cols = Phi[:, sl]
-        q = cols.shape[1]
-        th = np.zeros(q)
-        P = 1e4 * np.eye(q)
-        for k in range(N - 1):
-            f = cols[k]
-            Pf = P @ f
-            g = Pf / (forgetting + f @ Pf)
-            th = th + g * (dY[k, i] - f @ th)
-            P = (P - np.outer(g, Pf)) / forgetting
-            P = 0.5 * (P + P.T)
-            out[k + 1, sl] = th
+        out[:, sl] = _ew_rls(Phi[:-1, sl], dY[:, i], forgetting)
     return out
+
+
+def ew_rls_physical_k(traj: Trajectory, forgetting: float = 0.998) -> np.ndarray:
+    """k̂ (N,) of the same RLS given the true structure of the spring's equation,
+    x2' = −k x1 − c x2 + u (regressors x1, x2, u only: what benchmarks.md §2's 12.0 N/m
+    figure uses). A fairer baseline than the full library, which it cannot know online."""
+    F = np.column_stack([traj.y[:-1, 0], traj.y[:-1, 1], traj.u[:-1, 0]])
+    return -_ew_rls(F, np.diff(traj.y[:, 1]) / traj.dt, forgetting)[:, 0]
 
 
 def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) -> list[str]:
@@ -128,12 +144,13 @@ def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) 
         truth = -traj.theta[:, j]
         rmse = float(np.sqrt(np.mean((k_hat - truth) ** 2)))
         rmse_rls = float(np.sqrt(np.mean((rls - truth) ** 2)))
+        rmse_phys = float(np.sqrt(np.mean((ew_rls_physical_k(traj) - truth) ** 2)))
         top_alarm = names[alarms[0].order[0]] if alarms else "-"
         top_clear = names[cleared[0].order[0]] if cleared else "-"
         change = (alarms[0].change_seq - k_change) * dt * 1e3 if alarms else float("nan")
         lines.append(
             f"{seeds[i]:>4} {latency:8.0f} {change:9.0f} {within:9.0f} {rmse:8.2f} "
-            f"{rmse_rls:8.2f} {top_alarm:>9} {top_clear:>9} {len(early):>6}")
+            f"{rmse_rls:8.2f} {rmse_phys:9.2f} {top_alarm:>9} {top_clear:>9} {len(early):>6}")
     return lines
 
 
@@ -164,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     for det in detectors:
         config = replace(DriftConfig(), detector=det)  # type: ignore[arg-type]
         print(f"\n== drifting MSD, noise 0.05, detector {det}, action inflate, chunk {args.chunk}")
-        print("seed  alarm_ms change_ms within5_ms  k_rmse  rls_rmse top@alarm top@clear early")
+        print("seed  alarm_ms change_ms within5_ms  k_rmse  rls_rmse rls_phys  top@alarm "
+              "top@clear early")
         started = time.perf_counter()
         for line in drift_case(seeds, 0.05, args.chunk, config):
             print(line)

@@ -65,11 +65,10 @@ IntArray = npt.NDArray[np.int64]
 
 #: λθ of the author's benchmark settings (θ memory ≈ 1000 samples).
 AUTHOR_LAMBDA_THETA = 0.999
-#: λθ for a plant with a drift scenario. Measured on the drifting MSD (k 84 → 40 at 2.5 s)
-#: through the service's observer (safeguards on): at 0.999 and at pywynda's showcase 0.998
-#: θ(x2':x1) = −k/m is still ≈ 5–8 N/m off at the end of the run; at 0.995 it is within
-#: 5 N/m 1.6 s after the change and ends at −40.2. (Without safeguards 0.998 settles in 1.0 s,
-#: as benchmarks.md §2 reports: the safeguards' forgetting budget slows re-convergence.)
+#: λθ for a plant with a drift scenario: a device expected to change forgets faster (θ memory
+#: ≈ 200 samples). Besides re-converging sooner, the observer then settles before the drift
+#: detector's warm-up (1000 samples) ends; at 0.999 it is still converging after 1 s, and the
+#: detector reads that transient as a change on some stationary plants.
 DRIFT_LAMBDA_THETA = 0.995
 
 #: Physical parameters that are *not* drawn per plant: constants of nature or values the

@@ -185,7 +185,9 @@ class DriftSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     enabled: Flag = True
     detector: Literal["cusum", "page_hinkley", "glr"] = "cusum"
-    threshold: Threshold = 8.0
+    threshold: Threshold | None = Field(
+        default=None, description="None: the detector's calibrated default (cusum and "
+        "page_hinkley 24 σ·samples, glr 10 σ)")
     warmup: SampleCount = 1000
     cooldown: SampleCount = 1000
     action: Literal["alert", "inflate", "lower_lambda"] = "inflate"

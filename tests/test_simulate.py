@@ -21,21 +21,22 @@ from client.systems import SYSTEMS, get_system
 from schemas import codec
 from schemas.errors import InvalidArgumentError
 from schemas.keys import PLANT_ID_PATTERN
-from schemas.messages import PlantSpec
-from service._fleet import observer_from_spec
+from schemas.messages import PlantSpec, SampleBatch
+from service._fleet import Fleet
 
 
 def identify(plant: SimulatedPlant) -> np.ndarray:
-    """θ̂ history of `plant` through the service's observer: built from spec(), x0 = the first
-    measurement, Ψ = library.psi_batch(y, u, dt) (what the service does on ingest)."""
-    spec = plant.spec()
-    traj = plant.trajectory
-    u = traj.u if traj.u.shape[1] else None
-    assert spec.library is not None
-    Psi = spec.library.psi_batch(traj.y, u, dt=spec.dt)
-    observer = observer_from_spec(spec, x0=traj.y[0])
-    theta: np.ndarray = observer.run(traj.y, Psi).theta_hat
-    return theta
+    """The final θ̂ of `plant` through the service's pipeline without the network: a `Fleet`
+    registered with spec() ingests the plant's SampleBatches (x0 = the first measurement,
+    Ψ from the library, drift detection and its action included)."""
+    fleet = Fleet()
+    fleet.register(plant.plant_id, plant.spec())
+    for k, chunk in enumerate(plant.chunks(50)):
+        batch = SampleBatch(seq=chunk.seq.tolist(), t=chunk.t, y=chunk.y, u=chunk.u)
+        result = fleet.ingest([(plant.plant_id, codec.encode(batch), codec.MSGPACK_ENCODING)],
+                              now=float(k))
+        assert result.rejected == 0
+    return fleet.model(plant.plant_id).theta
 
 
 # --- register-spec sanity ------------------------------------------------------------------------
@@ -52,9 +53,8 @@ def test_spec_identifies_each_plant_through_the_service_observer(name: str) -> N
         assert codec.decode(codec.encode(spec), codec.MSGPACK_ENCODING, PlantSpec) == spec
         assert spec.x0 is None
         assert np.all(plant.trajectory.feedforward == 0.0)  # the service has no feed-forward
-        theta = identify(plant)
-        assert np.isfinite(theta).all()
-        final = theta[-1]
+        final = identify(plant)
+        assert np.isfinite(final).all()
         if name in IDENTIFIED:
             estimate = plant.system.physical_from_theta(final)
             for key, truth in plant.physical.items():
