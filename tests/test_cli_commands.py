@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from _live import free_port, wait_until
@@ -127,3 +128,52 @@ def test_an_unreachable_service_is_exit_1(capsys: pytest.CaptureFixture[str]) ->
     err = capsys.readouterr().err
     assert err.startswith("wynda: error: cannot open a Zenoh session")
     assert str(port) in err
+
+
+def test_simulate_records_and_plot_draws_the_recording(endpoint: str, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    recording = tmp_path / "run.jsonl"
+    assert main(["simulate", "lotka_volterra", "--plants", "2", "--duration", "5", "--fast",
+                 "--record", str(recording), "--json", "--connect", endpoint]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["plants"] == 2
+    assert summary["samples"] == 2 * 500
+    assert summary["plant_ids"] == ["lotka-volterra-000", "lotka-volterra-001"]
+    with WyndaClient(endpoint) as c:
+        for plant_id in summary["plant_ids"]:
+            assert c.wait_applied(plant_id).last_seq == 499
+    assert recording.stat().st_size > 0
+    out = tmp_path / "lv.png"
+    assert main(["plot", "lotka-volterra-001", "--recording", str(recording), "--out",
+                 str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out.stat().st_size > 10_000
+    assert main(["plot", "nobody", "--recording", str(recording)]) == 1
+    assert "has no updates of 'nobody'" in capsys.readouterr().err
+
+
+def test_plot_live(endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    stop = threading.Event()
+
+    def device() -> None:
+        with WyndaClient(endpoint) as c:
+            while not stop.wait(0.02):
+                c.publish("cli-tiny", [1.0], psi=[[0.1]])
+
+    thread = threading.Thread(target=device)
+    thread.start()
+    out = tmp_path / "tiny.png"
+    try:
+        assert main(["plot", "cli-tiny", "--duration", "1.5", "--out", str(out),
+                     "--connect", endpoint]) == 0
+    finally:
+        stop.set()
+        thread.join()
+    assert "updates)" in capsys.readouterr().out
+    assert out.stat().st_size > 10_000
+
+
+def test_simulate_refuses_half_a_drift(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", "msd", "--drift-at", "1.0"]) == 2
+    assert "--drift-at and --drift go together" in capsys.readouterr().err
