@@ -54,13 +54,18 @@ def test_the_demo_identifies_the_fleet_reports_the_drift_and_draws(tmp_path: Pat
             worst = float(row[-2])
             assert worst < 1.0, f"{row[0]} {row[1]}: {worst} % (worst in the fleet)"
     # The drift alert, for the drifting plant, naming the stiffness term.
-    alerts = re.findall(r"drift alert: (\S+) at t = ([0-9.]+) s.*top change (\S+):",
+    alerts = re.findall(r"drift alert: (\S+) at t = ([0-9.]+) s.*changed: (\S+?)[;,]",
                         result.stdout)
     assert alerts, result.stdout[-2000:]
     # Exactly one alert per drifting plant (two per system by default), none elsewhere.
     assert sorted(plant for plant, _, _ in alerts) == ["drifting-msd-000", "drifting-msd-001"]
-    assert all(term == "x2':x1" for _, _, term in alerts)
-    assert all(2.5 <= float(t) <= 2.6 for _, t, _ in alerts)
+    assert all(term.startswith("x2':") for _, _, term in alerts)  # the spring's equation
+    assert all(2.5 <= float(t) <= 2.6 for _, t, _ in alerts)  # within 100 ms of the change
+    # Each alert is followed by its "cleared", once k̂ has settled near the new stiffness.
+    cleared = re.findall(r"drift cleared: (\S+) at t = [0-9.]+ s; x2':x1 ([-0-9.]+) → ([-0-9.]+)",
+                         result.stdout)
+    assert sorted(plant for plant, _, _ in cleared) == ["drifting-msd-000", "drifting-msd-001"]
+    assert all(float(now) > -50.0 and float(before) < -70.0 for _, before, now in cleared)
     # The plots: three non-trivial PNG images.
     for name in ("convergence.png", "drift.png", "throughput.png"):
         path = tmp_path / "out" / name

@@ -115,3 +115,11 @@ def test_every_documented_wynda_command_parses() -> None:
             parser.parse_args(argv)
         except SystemExit as exc:
             raise AssertionError(f"{name}: `wynda {' '.join(argv)}` does not parse") from exc
+
+
+def test_local_links_and_images_exist() -> None:
+    for path in DOCS:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text()):
+            if "://" in target:
+                continue
+            assert (path.parent / target).exists(), f"{path.name}: {target} does not exist"

@@ -314,15 +314,15 @@ def _print_result(result: DemoResult) -> None:
     if not raised:
         out.print("drift: no alert was raised")
     for alert in raised:
-        top = alert.changes[0] if alert.changes else None
-        what = "" if top is None else (f"; top change {top.term}: {top.before:.4g} → "
-                                       f"{top.now:.4g} ({top.delta_sigma:+.1f} σ)")
-        change = "" if alert.change_t is None else f", change estimated at t = " \
-                                                   f"{alert.change_t:.3f} s"
+        change = "" if alert.change_t is None else f" (change estimated at t = " \
+                                                   f"{alert.change_t:.3f} s)"
+        terms = ", ".join(c.term for c in alert.changes) or "-"
         out.print(f"drift alert: {alert.plant_id} at t = {alert.t:.3f} s{change}; "
                   f"{alert.detector} {alert.statistic:.1f} > {alert.threshold:.1f}; "
-                  f"action {alert.action}{what}")
+                  f"changed: {terms}; action {alert.action}")
     for alert in result.alerts:
         if alert.cleared:
-            out.print(f"drift cleared: {alert.plant_id} at t = {alert.t:.3f} s")
+            moved = "".join(f"; {c.term} {c.before:.4g} → {c.now:.4g} ({c.delta_sigma:+.0f} σ)"
+                            for c in alert.changes[:2])
+            out.print(f"drift cleared: {alert.plant_id} at t = {alert.t:.3f} s{moved}")
     out.print("plots: " + ", ".join(str(path) for path in result.files))
