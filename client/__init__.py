@@ -1,7 +1,7 @@
 """The client package: what runs on the device side of wynda.
 
 - `WyndaClient` registers plants, publishes their samples (through Zenoh AdvancedPublishers,
-  so a service can recover what it missed), subscribes to parameter updates and drift alerts
+  with a cache of recent messages for recovery), subscribes to parameter updates and drift alerts
   and reads models and service stats.
 - The exception tree (`ClientError` and below) maps the service's ErrorReports onto types.
 - :mod:`client.systems` holds pure, seeded simulators of the WyNDA benchmark systems (numpy in,

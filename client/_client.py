@@ -62,9 +62,10 @@ log = logging.getLogger("wynda.client")
 
 M = TypeVar("M", bound=Message)
 
-DEFAULT_CACHE_SIZE: Final = 10_000
-"""Samples each plant's publisher keeps for recovery: 10 s at 1 kHz, the service's default
-snapshot interval at the benchmark systems' fastest common rate."""
+DEFAULT_CACHE_SIZE: Final = 1_000
+"""Messages (puts: a Sample or a whole SampleBatch) each plant's publisher keeps for recovery:
+10 s of 100 Hz single samples, or of 1 kHz in batches of 10. A cache holds whole payloads, so
+its memory is cache_size × message size per plant."""
 
 
 @dataclass(slots=True)
@@ -81,12 +82,13 @@ class WyndaClient:
         connect: endpoint(s) of the Zenoh router to join — the service's own listener
             (default ``tcp/127.0.0.1:7447``) or zenohd routers.
         zenoh_config: a Zenoh config file or `zenoh.Config` to use instead of the defaults
-            (client mode, multicast scouting off); `connect` is added to it when given.
+            (client mode, multicast scouting off); `connect`, when given, replaces its
+            ``connect/endpoints``.
         timeout: seconds a request (register, model, control, stats) waits for the service.
         format: the encoding of what this client sends (``"msgpack"`` or ``"json"``); the
             service answers and publishes a plant's messages in the format it registered with.
-        cache_size: samples each plant's AdvancedPublisher keeps so that a service can
-            recover what it missed (0: no cache).
+        cache_size: messages each plant's AdvancedPublisher keeps for recovery by an
+            advanced subscriber (0: no cache); see `DEFAULT_CACHE_SIZE`.
         transport: a `Transport` to use instead of opening a Zenoh session (tests).
 
     A closed client cannot be reused: every method then raises `ClientClosedError`.
@@ -240,10 +242,11 @@ class WyndaClient:
     def unregister(self, plant_id: str) -> ControlReply:
         """Forget the plant on the service; this client stops publishing for it."""
         reply = self._control(plant_id, "unregister")
-        with self._lock:
+        with self._lock:  # no publish of this plant is under way while we hold it
             plant = self._plants.pop(plant_id, None)
-        if plant is not None and plant.publisher is not None:
-            plant.publisher.undeclare()
+            if plant is not None and plant.publisher is not None:
+                plant.publisher.undeclare()
+                plant.publisher = None
         return reply
 
     def stats(self) -> list[ServiceStats]:

@@ -59,11 +59,11 @@ class Subscription(Generic[M]):
         self._closed = threading.Event()
         self._callback = callback
         self._thread: threading.Thread | None = None
-        if callback is not None:
+        self._handle: Handle | None = transport.subscribe(key, self._enqueue)
+        if callback is not None:  # after the subscribe: a failed one leaves no thread
             self._thread = threading.Thread(target=self._dispatch, name=f"wynda-sub {key}",
                                             daemon=True)
             self._thread.start()
-        self._handle: Handle | None = transport.subscribe(key, self._enqueue)
 
     @property
     def closed(self) -> bool:

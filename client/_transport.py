@@ -4,11 +4,12 @@
 numbers, validation, error mapping, subscriptions) can be unit-tested with an in-memory
 transport, and `ZenohTransport` is the one place that touches zenoh-python.
 
-Why an AdvancedPublisher per plant: it keeps the last `cache_size` samples and announces its
-sequence numbers (miss detection, heartbeats), so a subscriber that missed samples — a service
-that restarted, a congested link — can fetch them back from the device's cache (PROTOCOL.md
-"Delivery and recovery"). Samples are put with `CongestionControl.BLOCK`: the default drops
-40–50 % of a burst on loopback.
+Why an AdvancedPublisher per plant: it keeps the last `cache_size` messages and announces its
+sequence numbers (miss detection, heartbeats), so that an advanced subscriber that missed some
+— a service that restarted, a congested link — can fetch them from the device's cache
+(PROTOCOL.md "Publisher QoS"; the service side of that recovery is the reliability issue's).
+Samples are put with `CongestionControl.BLOCK`: the default drops 40–50 % of a burst on
+loopback.
 """
 
 from __future__ import annotations
@@ -81,10 +82,24 @@ def client_config(connect: str | Sequence[str] | None = DEFAULT_ENDPOINT,
                   zenoh_config: str | Path | zenoh.Config | None = None) -> zenoh.Config:
     """The Zenoh config of a client session.
 
-    With `zenoh_config` (a path or a `zenoh.Config`) that config is used as it is, plus the
-    `connect` endpoints if given. Otherwise: client mode, multicast scouting off (so a client
-    never talks to anything it was not pointed at), connecting to `connect`.
+    With `zenoh_config` (a path or a `zenoh.Config`, which is then modified) that config is
+    used, its ``connect/endpoints`` replaced by `connect` if given. Otherwise: client mode,
+    multicast scouting off (so a client never talks to anything it was not pointed at),
+    connecting to `connect`.
+
+    Raises:
+        InvalidArgumentError: a missing or malformed config file, or a malformed endpoint.
     """
+    try:
+        return _client_config(connect, zenoh_config)
+    except zenoh.ZError as exc:
+        raise InvalidArgumentError("connect" if zenoh_config is None else "zenoh_config",
+                                   "a valid Zenoh endpoint and configuration",
+                                   str(exc).split(" at ", 1)[0][:200]) from None
+
+
+def _client_config(connect: str | Sequence[str] | None,
+                   zenoh_config: str | Path | zenoh.Config | None) -> zenoh.Config:
     if isinstance(connect, str):
         connect = [connect]
     if zenoh_config is not None:

@@ -58,7 +58,7 @@ from service._fleet import (
 )
 from service._settings import ServiceSettings, zenoh_config
 from service._store import PlantRecord, Store
-from service.engine import ObserverBank, WyNDAObserver
+from service.engine import ObserverBank, SnapshotError, WyNDAObserver
 
 __all__ = ["WyndaService", "serve"]
 
@@ -225,7 +225,7 @@ class WyndaService:
         for record in records:
             try:
                 self.fleet.restore(record)
-            except InvalidArgumentError as exc:
+            except (InvalidArgumentError, SnapshotError) as exc:
                 assert self._store is not None
                 raise StoreError(self._store.path,
                                  f"plant {record.plant_id!r} cannot be restored: {exc}") from exc

@@ -654,8 +654,10 @@ class Fleet:
             raise SnapshotError("drift.alerts", str(exc)[:200]) from None
         plant.alerts = alerts[-ALERT_HISTORY:]
         plant.alert_count = len(plant.alerts)
-        open_alarm = alerts[-1] if alerts and not alerts[-1].cleared else None
-        plant.open_alert = None if open_alarm is None else open_alarm.alert_id
+        last = alerts[-1] if alerts else None
+        # An alarm of an earlier epoch was abandoned by a reset: it is never cleared.
+        plant.open_alert = (last.alert_id if last is not None and not last.cleared
+                            and last.epoch == plant.epoch else None)
 
     # --- errors -----------------------------------------------------------------------------
 
@@ -866,11 +868,12 @@ class Fleet:
         group.t[s_last] = t[last]
         group.last_seq[s_last] = seq[last]
         self._schedule(group, slots, seq, t, ok_rows, step, now, result.out)
-        for event in group.drift.update(group.bank, slots, step, seq, t, Y, Psi):
-            self._alert(group.plants[event.slot], event, result.out)
         np.add.at(group.applied, done, 1)
         group.dirty[done] = True
         result.applied += int(done.shape[0])
+        # Last, once the samples are fully booked: detection only adds to what is published.
+        for event in group.drift.update(group.bank, slots, step, seq, t, Y, Psi):
+            self._alert(group.plants[event.slot], event, result.out)
 
     def _alert(self, plant: Plant, event: DriftEvent, out: Outgoing) -> None:
         """A detector event as the DriftAlert to publish and keep (PROTOCOL.md DriftAlert)."""

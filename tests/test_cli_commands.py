@@ -177,3 +177,31 @@ def test_plot_live(endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_simulate_refuses_half_a_drift(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["simulate", "msd", "--drift-at", "1.0"]) == 2
     assert "--drift-at and --drift go together" in capsys.readouterr().err
+
+
+def test_simulating_the_same_plants_again_starts_a_new_epoch(
+        endpoint: str, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["simulate", "lotka_volterra", "--plants", "1", "--duration", "2", "--fast",
+            "--id-prefix", "again", "--json", "--connect", endpoint]
+    assert main(argv) == 0
+    assert main(argv) == 0  # the trajectory starts over at t = 0: the plant is reset
+    capsys.readouterr()
+    with WyndaClient(endpoint) as c:
+        model = c.wait_applied("again-000")
+    assert model.epoch == 1
+    assert model.last_seq == 399  # seq numbering goes on across epochs
+    assert model.duplicates == 0
+
+
+@pytest.mark.parametrize(("argv", "code", "message"), [
+    (["models", "--connect", "foo"], 2, "connect: expected a valid Zenoh endpoint"),
+    (["models", "--timeout", "0"], 2, "timeout: expected seconds"),
+    (["plot", "x", "--recording", "/nonexistent/rec.jsonl"], 1, "No such file"),
+    (["simulate", "msd", "--record", "/nonexistent/dir/r.jsonl"], 2, "is not a directory"),
+])
+def test_bad_arguments_are_reported_not_raised(argv: list[str], code: int, message: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == code
+    err = capsys.readouterr().err
+    assert err.startswith("wynda: error:")
+    assert message in err

@@ -1,4 +1,4 @@
-"""The operator's commands: ``models``, ``model``, ``watch``, ``stats``.
+"""The client-side commands: ``simulate``, ``models``, ``model``, ``watch``, ``stats``, ``plot``.
 
 Each connects a `WyndaClient` as a Zenoh client (default ``tcp/127.0.0.1:7447``, the embedded
 router of ``wynda serve``), prints, and closes it. Refusals by the service (an unknown plant)
@@ -18,10 +18,11 @@ from pathlib import Path
 from typing import Any, TypeAlias
 
 from client import DEFAULT_ENDPOINT, WyndaClient
-from schemas.messages import DriftAlert, ErrorReport, Message, ParamUpdate
+from client.simulate import SimulatedPlant
+from schemas.messages import DriftAlert, ErrorReport, Message, ModelSnapshot, ParamUpdate
 from wynda._output import as_json, console, print_json, print_table
 
-__all__ = ["add_client_options", "add_commands", "open_client"]
+__all__ = ["add_client_options", "add_commands", "open_client", "register_fresh"]
 
 Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
@@ -102,6 +103,13 @@ def _add_simulate(commands: Subparsers) -> None:
     cmd.set_defaults(run=_cmd_simulate)
 
 
+def register_fresh(client: WyndaClient, plant: SimulatedPlant) -> None:
+    """Register `plant`; one that already has samples (a kept --data-dir, a second
+    simulation) is reset, since its trajectory starts again from t = 0."""
+    if client.register(plant.plant_id, plant.spec(), replace=True).samples_applied > 0:
+        client.reset(plant.plant_id)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from client.plots import Recording
     from client.simulate import DriftScenario, Streamer, simulated_fleet
@@ -126,10 +134,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             else:
                 recording.add_alert(message)
 
+    if args.record is not None and not args.record.parent.is_dir():
+        print(f"wynda: error: --record: {args.record.parent} is not a directory",
+              file=sys.stderr)
+        return 2
     with open_client(args) as client:
         client.wait_for_service(timeout=args.timeout)
         for plant in plants:
-            client.register(plant.plant_id, plant.spec(), replace=True)
+            register_fresh(client, plant)
         if args.record is not None:
             pattern = plants[0].plant_id.rsplit("-", 1)[0] + "-*"
             client.subscribe_params(pattern, keep)
@@ -165,9 +177,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _add_plot(commands: Subparsers) -> None:
     cmd = commands.add_parser(
         "plot", help="plot one plant's parameters over time (live or from a recording)",
-        description="θ̂ ± 2σ of every term of PLANT over time, one panel per equation, alerts "
-                    "marked: from a recording (`wynda simulate --record`) or live for "
-                    "--duration seconds.")
+        description="θ̂ ± 2σ of every term of PLANT over time (live: one panel per equation, "
+                    "named terms; from a recording: θ0 … in one panel), alerts marked: from a "
+                    "recording (`wynda simulate --record`) or live for --duration seconds.")
     cmd.add_argument("plant", help="the plant id")
     source = cmd.add_mutually_exclusive_group()
     source.add_argument("--recording", type=Path, metavar="FILE",
@@ -230,14 +242,19 @@ def _cmd_models(args: argparse.Namespace) -> int:
         return 0
     rows = [(m.plant_id, f"{m.spec.n}×{m.spec.p}", m.epoch,
              "-" if m.last_seq is None else m.last_seq, m.samples_applied, m.rejected,
-             m.duplicates, m.gaps, sum(1 for a in m.alerts if not a.cleared),
+             m.duplicates, m.gaps, _open_alarms(m),
              "ok" if m.health.ok else "; ".join(m.health.problems))
             for m in found.values()]
     print_table(f"{len(rows)} plant(s)", ["plant", "n×p", "epoch", "last seq", "applied",
-                                          "rejected", "dup", "gaps", "alerts", "health"],
-                rows, right=("epoch", "last seq", "applied", "rejected", "dup", "gaps",
-                             "alerts"))
+                                          "rejected", "dup", "gaps", "drifting", "health"],
+                rows, right=("epoch", "last seq", "applied", "rejected", "dup", "gaps"))
     return 0
+
+
+def _open_alarms(model: ModelSnapshot) -> str:
+    """"yes" while the plant's last alarm has no cleared follow-up (of this epoch)."""
+    last = model.alerts[-1] if model.alerts else None
+    return "yes" if last is not None and not last.cleared and last.epoch == model.epoch else ""
 
 
 # --- model --------------------------------------------------------------------------------------
@@ -376,12 +393,12 @@ _STATS_FIELDS = ("plants", "samples_received", "samples_applied", "samples_rejec
 def _cmd_stats(args: argparse.Namespace) -> int:
     with open_client(args) as client:
         found = client.stats()
+    if not found:
+        print("wynda: error: no wynda service answered", file=sys.stderr)
+        return 1
     if args.json:
         print_json([as_json(s) for s in found])
         return 0
-    if not found:
-        print("no wynda service answered", file=sys.stderr)
-        return 1
     for stats in found:
         data: dict[str, Any] = as_json(stats)
         rows = [("uptime", f"{stats.uptime_s:.1f} s")]

@@ -33,10 +33,10 @@ from typing import Any, Final
 import numpy as np
 
 from client import WyndaClient
-from client.plots import Recording, plot_convergence, plot_drift, plot_throughput
 from client.simulate import SimulatedPlant, Streamer, simulated_fleet
 from client.systems import SYSTEMS
 from schemas.messages import DriftAlert, ModelSnapshot, ParamUpdate
+from wynda._commands import register_fresh
 from wynda._output import as_json, console, print_json, print_table, progress
 
 __all__ = ["DemoResult", "ParameterRow", "add_demo", "run_demo"]
@@ -154,6 +154,8 @@ class _Inbox:
     """ParamUpdates and DriftAlerts from the subscriptions' threads, into one Recording."""
 
     def __init__(self) -> None:
+        from client.plots import Recording  # matplotlib: only when the demo runs
+
         self.recording = Recording()
         self.alerts: list[DriftAlert] = []
         self._lock = threading.Lock()
@@ -187,7 +189,7 @@ def run_demo(*, out_dir: Path, duration_s: float = DEFAULT_DURATION_S,
         with WyndaService(settings) as service, WyndaClient(endpoint, timeout=10.0) as client:
             client.wait_for_service()
             for plant in plants:
-                client.register(plant.plant_id, plant.spec())
+                register_fresh(client, plant)
             client.subscribe_params("*", inbox.param)
             client.subscribe_alerts("*", inbox.alert)
             time.sleep(0.3)  # let the subscriptions reach the router before data flows
@@ -211,23 +213,16 @@ def run_demo(*, out_dir: Path, duration_s: float = DEFAULT_DURATION_S,
 
 
 def _settled(client: WyndaClient, plants: Sequence[SimulatedPlant]) -> dict[str, ModelSnapshot]:
-    """Every plant's model once the service has applied its last sample (bounded wait)."""
-    last = {plant.plant_id: plant.n_samples - 1 for plant in plants}
+    """Every plant's model once the service has applied all it was sent (bounded wait)."""
     deadline = time.monotonic() + SETTLE_TIMEOUT_S
-    while True:
-        models = client.models()
-        behind = [pid for pid, seq in last.items()
-                  if pid not in models or models[pid].last_seq != seq]
-        if not behind:
-            return models
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"the service did not apply every sample within "
-                               f"{SETTLE_TIMEOUT_S:g} s (behind: {', '.join(behind[:5])})")
-        time.sleep(0.1)
+    return {plant.plant_id: client.wait_applied(
+        plant.plant_id, timeout=max(deadline - time.monotonic(), 1.0)) for plant in plants}
 
 
 def _plots(out_dir: Path, plants: Sequence[SimulatedPlant], drifting: Sequence[SimulatedPlant],
            inbox: _Inbox, meter: _Throughput) -> list[Path]:
+    from client.plots import plot_convergence, plot_drift, plot_throughput
+
     firsts: dict[str, SimulatedPlant] = {}
     for plant in plants:
         firsts.setdefault(plant.system_name, plant)

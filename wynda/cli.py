@@ -12,10 +12,11 @@ hides an environment variable or a key of the TOML file.
 
 Exit codes:
     0    the command finished (``serve``: the service stopped on SIGINT or SIGTERM)
-    1    runtime failure: the service could not start or run, e.g. a StoreError for a database
-         that cannot be used
+    1    runtime failure: the service could not start or run (e.g. a StoreError for a database
+         that cannot be used), no service answered, the service refused (an unknown plant), or
+         a file could not be read or written
     2    usage or configuration error: an unknown flag or subcommand, or an invalid value from a
-         flag, the environment or the TOML file
+         flag, the environment or the TOML file (InvalidArgumentError, ConfigError)
     130  interrupted by Ctrl-C before the service took over signal handling
 """
 
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
-from schemas.errors import WyndaError
+from schemas.errors import InvalidArgumentError, WyndaError
 from service._errors import ConfigError
 from service._settings import (
     CONFIG_ENV_VAR,
@@ -205,10 +206,10 @@ def main(argv: list[str] | None = None) -> int:
     run: Command = args.run
     try:
         return run(args)
-    except ConfigError as exc:
+    except (ConfigError, InvalidArgumentError) as exc:  # a value the user gave is unusable
         _report(exc)
         return EXIT_USAGE
-    except WyndaError as exc:
+    except (WyndaError, OSError) as exc:  # the service refused, is unreachable; a file
         _report(exc)
         return EXIT_FAILURE
     except KeyboardInterrupt:
