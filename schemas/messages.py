@@ -187,7 +187,7 @@ class DriftSettings(BaseModel):
     detector: Literal["cusum", "page_hinkley", "glr"] = "cusum"
     threshold: Threshold | None = Field(
         default=None, description="None: the detector's calibrated default (cusum and "
-        "page_hinkley 24 σ·samples, glr 10 σ)")
+        "page_hinkley 8 σ·samples, glr 7 σ)")
     warmup: SampleCount = 1000
     cooldown: SampleCount = 1000
     action: Literal["alert", "inflate", "lower_lambda"] = "inflate"

@@ -91,12 +91,13 @@ Action = Literal["alert", "inflate", "lower_lambda"]
 DETECTORS: tuple[Detector, ...] = ("cusum", "page_hinkley", "glr")
 ACTIONS: tuple[Action, ...] = ("alert", "inflate", "lower_lambda")
 #: The default threshold of each detector: h in σ·samples beyond the allowance (CUSUM, PH), or
-#: σ of the windowed GLR. The windowed scores are autocorrelated (the innovations of an
-#: observer with Kx ≈ 1 − λx are), so excursions of 4–5 σ lasting tens of samples occur on
-#: stationary plants; these values gave no false alarm on 400 stationary drifting-MSD plants
-#: with ±10 % parameter spread (5 s each, noise 0.05, through the service's fleet) while
-#: detecting all 40 drifting ones, median latency 24–32 ms (glr: 3 of 20 missed at 10).
-DEFAULT_THRESHOLDS: dict[str, float] = {"cusum": 24.0, "page_hinkley": 24.0, "glr": 10.0}
+#: σ of the windowed GLR. Alone, these fire on some stationary plants: the windowed scores are
+#: autocorrelated (so are the innovations of an observer with Kx ≈ 1 − λx), and excursions of
+#: 4–5 σ lasting tens of samples occur. The innovation-size gate (`DriftConfig.gate`) removes
+#: those: with it, no false alarm on 400 stationary drifting-MSD plants with ±10 % parameter
+#: spread (5 s each, noise 0.05, through the service's fleet; 9 per 200 without it), and the
+#: benchmark's drifting MSD alarms in 24–69 ms on all 10 seeds (bench/drift.py).
+DEFAULT_THRESHOLDS: dict[str, float] = {"cusum": 8.0, "page_hinkley": 8.0, "glr": 7.0}
 SNAPSHOT_FORMAT = "wynda.drift"
 SNAPSHOT_VERSION = 1
 GLR_BLOCKS = 8  # K: onsets on a grid of the last K blocks (+ the current partial block)
@@ -104,13 +105,14 @@ GLR_BLOCKS = 8  # K: onsets on a grid of the last K blocks (+ the current partia
 # config row
 _C_ENABLED, _C_DETECTOR, _C_THRESHOLD, _C_WARMUP, _C_COOLDOWN, _C_ACTION = 0, 1, 2, 3, 4, 5
 _C_BETA, _C_ALLOWANCE, _C_TS, _C_CLIP, _C_SETTLE, _C_CLEAR = 6, 7, 8, 9, 10, 11
-_C_BLOCK, _C_SELECT = 12, 13
-CONFIG_SIZE = 14
+_C_BLOCK, _C_SELECT, _C_GATE = 12, 13, 14
+CONFIG_SIZE = 15
 # state row, scalars
 _S_COUNT, _S_COOL, _S_ACTIVE, _S_CALM, _S_HOLD, _S_LAMBDA = 0, 1, 2, 3, 4, 5
 _S_ALARM_SEQ, _S_ALARM_T, _S_CHANGE_SEQ, _S_CHANGE_T, _S_STAT = 6, 7, 8, 9, 10
 _S_FILL, _S_HEAD, _S_NB, _S_SEQ0, _S_VE_N, _S_LAST_T, _S_DT, _S_LAST_SEQ = (
     11, 12, 13, 14, 15, 16, 17, 18)
+_S_WNIS = 19  # windowed, whitened NIS per equation (the innovation-size gate)
 _S_SCALARS = 24
 
 EV_NONE, EV_ALARM, EV_CLEARED, EV_HOLD_OVER = 0, 1, 2, 3
@@ -142,6 +144,8 @@ class DriftConfig:
         glr_block: B, samples per onset block of the GLR grid.
         select_ratio: re-open the parameters whose long-run-normalised score is within this
             fraction of the largest.
+        gate: an alarm also needs the innovations' windowed RMS (whitened per equation by its
+            tracked variance, averaged over equations) above this many σ.
         variance: Pθ diagonal for re-opened parameters (None: trace cap / p).
         state_variance: Px ← this·I on ``inflate``.
         lambda_low: the temporary λθ of ``lower_lambda``.
@@ -162,6 +166,7 @@ class DriftConfig:
     clear_sigma: float = 3.0
     glr_block: int = 8
     select_ratio: float = 0.85
+    gate: float = 2.5
     variance: float | None = None
     state_variance: float = 0.1
     lambda_low: float = 0.99
@@ -200,6 +205,7 @@ class DriftConfig:
         number("clip", 1.0, 1e6, open_lo=False)
         number("clear_sigma", 0.0, 1e6)
         number("select_ratio", 0.0, 1.0)
+        number("gate", 0.0, 1e6, open_lo=False)
         number("state_variance", 0.0, 1e300)
         number("lambda_low", 0.0, 1.0)
         if self.variance is not None:
@@ -352,6 +358,15 @@ def _update_rows(  # pragma: no cover - compiled
             else:
                 X[o_ve + i] = bs * X[o_ve + i] + (1.0 - bs) * min(e2, clip2 * X[o_ve + i])
         X[_S_VE_N] = nve + 1.0
+        # The gate's statistic: the innovations' windowed mean square, each equation in units
+        # of its tracked variance (≈ 1 under no change; a real change makes the prediction
+        # error grow — ~5–10 σ within 50 ms on the drifting MSD).
+        wn = 0.0
+        for i in range(n):
+            w = X[o_ve + i]
+            if w > 0.0:
+                wn += innov[r, i] * innov[r, i] / w
+        X[_S_WNIS] = beta * X[_S_WNIS] + (1.0 - beta) * wn / n
         # score, information, windowed sums
         zmax = 0.0
         for j in range(p):
@@ -456,7 +471,9 @@ def _update_rows(  # pragma: no cover - compiled
                 X[_S_NB] = float(min(nb_ + 1, K))
                 X[_S_FILL] = 0.0
         stat_out[r] = best
-        if best > h:
+        # Alarm only when the innovations are large too: the score's excursions on a
+        # stationary plant (it is autocorrelated) rarely coincide with large innovations.
+        if best > h and math.sqrt(X[_S_WNIS]) > c[_C_GATE]:
             events[r] = EV_ALARM
             X[_S_ACTIVE] = 1.0
             X[_S_COOL] = c[_C_COOLDOWN]
@@ -565,6 +582,7 @@ class DriftBank:
         row[_C_CLEAR] = config.clear_sigma
         row[_C_BLOCK] = float(config.glr_block)
         row[_C_SELECT] = config.select_ratio
+        row[_C_GATE] = config.gate
         self._cfgs[slot] = row
         self._configs[slot] = config
 
