@@ -41,7 +41,8 @@ import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Final, NamedTuple, cast
+from functools import lru_cache
+from typing import ClassVar, Final, NamedTuple, cast
 
 import msgpack
 import numpy as np
@@ -49,7 +50,7 @@ import numpy as np
 from schemas import codec, limits
 from schemas.codec import Format, SampleLayout, decode_samples_fast
 from schemas.errors import InvalidArgumentError, SchemaError
-from schemas.keys import validate_plant_id
+from schemas.keys import PLANT_ID_PATTERN, validate_plant_id
 from schemas.library import CandidateLibrary
 from schemas.messages import (
     DriftAlert,
@@ -74,11 +75,15 @@ from service.engine import (
     WyNDAObserver,
 )
 
-__all__ = ["Checkpoint", "Fleet", "IngestResult", "Outgoing", "RegisterOutcome",
-           "observer_from_spec"]
+__all__ = ["Checkpoint", "Fleet", "FleetFullError", "IngestResult", "Outgoing",
+           "RegisterOutcome", "RegistrationRateError", "SpecConflictError", "UnknownPlantError",
+           "observer_from_spec", "plant_state_bytes"]
 
 _NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
+_NOT_AN_ID: Final = "<not a plant id>"  # the one limiter of every key chunk that is no plant id
+_HINT_LIMITS: Final = {"max_array_len": 64, "max_map_len": 64, "max_str_len": 1024,
+                       "max_bin_len": 0, "max_ext_len": 4096}  # _seq_hint's msgpack bounds
 _SEQ_HINT_BYTES: Final = 4096  # refused payloads up to this size are parsed for their seq
 _VECTOR_MIN: Final = 8  # fewer single Samples of one layout are decoded one by one
 _ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
@@ -129,9 +134,12 @@ def error_code(exc: InvalidArgumentError) -> ErrorCode:
 
 def report_for(exc: InvalidArgumentError, plant_id: str | None, seq: int | None = None,
                code: ErrorCode | None = None) -> ErrorReport:
-    """An ErrorReport carrying the error's field, expected and received."""
+    """An ErrorReport carrying the error's field, expected and received. The code is `code`,
+    else the error's own (the Fleet's refusals carry one, e.g. `RegistrationRateError` →
+    ``rate_limited``), else what `error_code` infers."""
+    own: ErrorCode | None = getattr(exc, "code", None)
     return ErrorReport(
-        code=code or error_code(exc), message=str(exc)[:4000], plant_id=plant_id,
+        code=code or own or error_code(exc), message=str(exc)[:4000], plant_id=plant_id,
         field=exc.argument[:4000], expected=exc.expected[:4000], received=exc.received[:4000],
         seq=seq,
     )
@@ -139,12 +147,14 @@ def report_for(exc: InvalidArgumentError, plant_id: str | None, seq: int | None 
 
 def _seq_hint(payload: bytes, encoding: str) -> int | None:
     """The seq a refused sample claims, for its ErrorReport, if it is cheap to tell: small
-    payloads only, plain msgpack / JSON data (nothing is evaluated), None otherwise."""
+    payloads only, plain msgpack / JSON data (nothing is evaluated), None otherwise. msgpack
+    allocates a container of the declared length before reading it, so containers are capped
+    at 64 entries: 4 kB of nested headers then cost at most ~0.5 MB, not ~30 MB."""
     if len(payload) > _SEQ_HINT_BYTES:
         return None
     try:
         data = json.loads(payload) if encoding.startswith(codec.JSON_ENCODING) else \
-            msgpack.unpackb(payload, raw=False, strict_map_key=True)
+            msgpack.unpackb(payload, raw=False, strict_map_key=True, **_HINT_LIMITS)
     except Exception:  # anything undecodable simply has no hint
         return None
     seq = data.get("seq") if isinstance(data, dict) else None
@@ -202,6 +212,7 @@ class Plant:
     alerts: list[DriftAlert] = field(default_factory=list)  # the last ALERT_HISTORY, oldest first
     alert_count: int = 0  # alerts ever raised or cleared (changes the model's cache key)
     open_alert: str | None = None  # the alert_id of an alarm not yet cleared
+    state_bytes: int = 0  # plant_state_bytes(n, p), counted against Fleet.max_state_bytes
 
 
 class _Group:
@@ -298,13 +309,36 @@ class RegisterOutcome:
 class SpecConflictError(InvalidArgumentError):
     """A register with a spec different from the registered one, without replace."""
 
+    code: ClassVar[ErrorCode] = "spec_conflict"
+
 
 class FleetFullError(InvalidArgumentError):
-    """The service already holds its maximum number of plants."""
+    """The service already holds its maximum number of plants, or of observer-state bytes."""
+
+    code: ClassVar[ErrorCode] = "over_limit"
+
+
+class RegistrationRateError(InvalidArgumentError):
+    """Plants are being created faster than ``register_rate_per_s`` (after the burst)."""
+
+    code: ClassVar[ErrorCode] = "rate_limited"
 
 
 class UnknownPlantError(InvalidArgumentError):
     """No plant of that id is registered."""
+
+    code: ClassVar[ErrorCode] = "unknown_plant"
+
+
+@lru_cache(maxsize=256)
+def plant_state_bytes(n: int, p: int) -> int:
+    """Bytes one (n, p) plant holds in its shape group: its bank row (state, config), its
+    drift-detector row and the group's per-slot bookkeeping (what `max_state_bytes` counts;
+    a bank's capacity doubling may hold up to twice as much)."""
+    bank = ObserverBank(n, p, capacity=1).bytes_per_plant
+    drift = 8 * DriftBank(n, p, 1).state_floats
+    per_slot = 8 * (4 * n + 2 * p + 12) + 3  # x_hat, innovation, θ, σθ, scalars, flags
+    return bank + drift + per_slot
 
 
 @dataclass(slots=True)
@@ -395,17 +429,55 @@ class Checkpoint:
 
 
 class Fleet:
-    """All plants of one service instance. Not thread-safe: one caller at a time."""
+    """All plants of one service instance. Not thread-safe: one caller at a time.
+
+    Limits (each refusal changes nothing and says which limit, what it allows and what came):
+
+    * ``max_plants`` registered plants, and ``max_state_bytes`` bytes of observer state in
+      all (`plant_state_bytes` per plant: a (3, 30) plant is ≈ 12 kB, a (32, 1024) one
+      ≈ 8.7 MB) → `FleetFullError` (``over_limit``);
+    * ``register_rate_per_s`` plant creations per second with bursts of
+      ``register_burst`` (a token bucket; a replacing registration creates an observer and
+      counts, an idempotent re-registration is free; applied when `register` is given `now`)
+      → `RegistrationRateError` (``rate_limited``);
+    * ErrorReports: ``error_reports_per_s`` per plant with bursts of ``error_burst``; for
+      samples of unknown plants the same per id (the last 4096 ids remembered), and at most
+      ``unknown_reports_per_s`` (bursts of ``unknown_burst``) for all unknown ids together, so
+      that a stream of ever new ids cannot turn every message into a published report.
+      Every refused sample is counted whether reported or not.
+    """
 
     def __init__(self, *, max_plants: int = 100_000, error_reports_per_s: float = 2.0,
-                 error_burst: int = 5) -> None:
+                 error_burst: int = 5, register_rate_per_s: float = 1000.0,
+                 register_burst: int = 10_000, max_state_bytes: int = 4 * 1024**3,
+                 unknown_reports_per_s: float = 20.0, unknown_burst: int = 100) -> None:
+        for name, value in (("max_plants", max_plants), ("error_reports_per_s",
+                            error_reports_per_s), ("error_burst", error_burst),
+                            ("register_rate_per_s", register_rate_per_s),
+                            ("register_burst", register_burst),
+                            ("max_state_bytes", max_state_bytes),
+                            ("unknown_reports_per_s", unknown_reports_per_s),
+                            ("unknown_burst", unknown_burst)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise InvalidArgumentError(name, "a finite number > 0", repr(value)[:40])
         self.max_plants = max_plants
         self.error_rate = error_reports_per_s
         self.error_burst = float(error_burst)
+        self.register_rate = register_rate_per_s
+        self.register_burst = float(register_burst)
+        self.max_state_bytes = max_state_bytes
+        self.state_bytes = 0  # what the registered plants hold (plant_state_bytes each)
+        self.unknown_rate = unknown_reports_per_s
+        self.unknown_burst = float(unknown_burst)
+        self._register_bucket: _TokenBucket | None = None  # made at the first timed register
+        self._unknown_bucket: _TokenBucket | None = None  # every unknown id's reports together
         self.plants: dict[str, Plant] = {}
-        self.groups: dict[tuple[int, int], _Group] = {}
+        self.groups: dict[tuple[int, int], _Group] = {}  # a group goes with its last plant
+        # Ψ groups (library, dt) by key, with how many plants use each: freed with the last.
         self._psi_groups: dict[tuple[bytes, float], int] = {}
-        self._psi_libs: list[tuple[CandidateLibrary, float]] = []
+        self._psi_libs: dict[int, tuple[CandidateLibrary, float]] = {}
+        self._psi_users: dict[int, tuple[tuple[bytes, float], int]] = {}
+        self._psi_next = 0
         self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
         self._specs: dict[bytes, _SharedSpec] = {}
         self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
@@ -425,12 +497,17 @@ class Fleet:
         return plant
 
     def register(self, plant_id: str, spec: PlantSpec, *, replace: bool = False,
-                 format: Format = "msgpack") -> RegisterOutcome:
+                 format: Format = "msgpack", now: float | None = None) -> RegisterOutcome:
         """Create a plant, or keep it (same spec), or replace it (``replace=True``).
+
+        `now` (the caller's monotonic clock, s) applies the registration rate limit to
+        creations and replacements; None applies none.
 
         Raises:
             InvalidArgumentError: a bad plant id. SpecConflictError: a different spec without
-            `replace`. FleetFullError: `max_plants` reached. Nothing changes on any of them.
+            `replace`. FleetFullError: `max_plants` or `max_state_bytes` reached.
+            RegistrationRateError: the registration rate is spent. Nothing changes on any of
+            them.
         """
         validate_plant_id(plant_id)
         spec_key = codec.encode(spec, "json")
@@ -444,6 +521,8 @@ class Fleet:
                     "spec", "the registered spec (or register with replace=true)",
                     "a different spec",
                 )
+            self._check_state_bytes(spec, existing.state_bytes)
+            self._take_registration(now)
             old_group, old_slot = existing.group, existing.slot
             kept = {name: int(getattr(old_group, name)[old_slot])
                     for name in ("last_seq", "applied", "duplicates", "gaps")}
@@ -458,8 +537,34 @@ class Fleet:
         if len(self.plants) >= self.max_plants:
             raise FleetFullError("plants", f"at most {self.max_plants} registered plants",
                                  f"{len(self.plants)} registered")
+        self._check_state_bytes(spec, 0)
+        self._take_registration(now)
         return RegisterOutcome(self._create(plant_id, spec, spec_key, 0, format), created=True,
                                replaced=False)
+
+    def _check_state_bytes(self, spec: PlantSpec, freed: int) -> None:
+        """FleetFullError if a plant of `spec` (replacing one that holds `freed`) would take
+        the observer state beyond `max_state_bytes`."""
+        need = plant_state_bytes(spec.n, spec.p)
+        if self.state_bytes - freed + need > self.max_state_bytes:
+            raise FleetFullError(
+                "plants", f"at most {self.max_state_bytes} bytes of observer state in all",
+                f"{self.state_bytes - freed} bytes held, {need} more for an "
+                f"(n, p) = ({spec.n}, {spec.p}) plant")
+
+    def _take_registration(self, now: float | None) -> None:
+        """Spend one token of the registration bucket, or RegistrationRateError."""
+        if now is None:
+            return
+        bucket = self._register_bucket
+        if bucket is None:
+            bucket = self._register_bucket = _TokenBucket(self.register_burst, now)
+        if not bucket.take(self.register_rate, self.register_burst, max(now, bucket.stamp)):
+            wait = (1.0 - bucket.tokens) / self.register_rate
+            raise RegistrationRateError(
+                "<payload>", f"at most {self.register_rate:g} new plants/s (bursts of "
+                f"{self.register_burst:g}); retry in {wait:.3g} s",
+                "a new plant while that budget is spent")
 
     def _create(self, plant_id: str, spec: PlantSpec, spec_key: bytes, epoch: int,
                 format: Format) -> Plant:
@@ -477,10 +582,12 @@ class Fleet:
             self._specs[spec_key] = shared
         shared.users += 1
         plant = Plant(plant_id, shared.spec, shared.key, shared.layout, shared.kind, group,
-                      slot, epoch, format=format)
+                      slot, epoch, format=format,
+                      state_bytes=plant_state_bytes(spec.n, spec.p))
         self._configure_slot(plant)
         group.plants[slot] = plant
         self.plants[plant_id] = plant
+        self.state_bytes += plant.state_bytes
         self.dirty.add(plant_id)
         return plant
 
@@ -496,8 +603,11 @@ class Fleet:
             key = (spec.library.model_dump_json().encode(), spec.dt)
             gid = self._psi_groups.get(key)
             if gid is None:
-                gid = self._psi_groups[key] = len(self._psi_libs)
-                self._psi_libs.append((spec.library, spec.dt))
+                gid = self._psi_groups[key] = self._psi_next
+                self._psi_next += 1
+                self._psi_libs[gid] = (spec.library, spec.dt)
+                self._psi_users[gid] = (key, 0)
+            self._psi_users[gid] = (key, self._psi_users[gid][1] + 1)
             group.psi_group[slot] = gid
 
     def _remove(self, plant: Plant) -> None:
@@ -506,10 +616,20 @@ class Fleet:
         if shared.users == 0:
             del self._specs[plant.spec_key]
         group = plant.group
+        gid = int(group.psi_group[plant.slot])
+        if gid >= 0:  # the last user of a (library, dt) frees it
+            key, users = self._psi_users[gid]
+            if users > 1:
+                self._psi_users[gid] = (key, users - 1)
+            else:
+                del self._psi_users[gid], self._psi_libs[gid], self._psi_groups[key]
         group.bank.remove(plant.slot)
         group.clear_slot(plant.slot)
         del group.plants[plant.slot]
         del self.plants[plant.plant_id]
+        self.state_bytes -= plant.state_bytes
+        if not group.plants:  # an empty group goes: shapes come and go, memory must not stay
+            del self.groups[(group.n, group.p)]
 
     def unregister(self, plant_id: str) -> Plant:
         """Forget a plant (UnknownPlantError if it is not registered)."""
@@ -671,24 +791,45 @@ class Fleet:
                 plant.limiter = _TokenBucket(self.error_burst, now)
             limiter = plant.limiter
         else:
-            found = self._unknown.get(plant_id)
+            # Keyed by the id only when it is one (a key chunk may be any length), LRU.
+            name = plant_id if len(plant_id) <= limits.MAX_PLANT_ID_LENGTH and \
+                PLANT_ID_PATTERN.fullmatch(plant_id) is not None else _NOT_AN_ID
+            found = self._unknown.get(name)
             if found is None:
                 if len(self._unknown) >= _UNKNOWN_LIMITER_SIZE:
                     self._unknown.popitem(last=False)
-                found = self._unknown[plant_id] = _TokenBucket(self.error_burst, now)
+                found = self._unknown[name] = _TokenBucket(self.error_burst, now)
+            else:
+                self._unknown.move_to_end(name)
             limiter = found
         before = limiter.suppressed
         fmt: Format = plant.format if plant is not None else "msgpack"
         if limiter.take(self.error_rate, self.error_burst, now):
             limiter.suppressed = 0
-            out.errors.append((plant_id, fmt, report))
         elif before == 0:
-            out.errors.append((plant_id, fmt, ErrorReport(
+            report = ErrorReport(
                 code="rate_limited", plant_id=plant_id if plant is not None else None,
                 message=f"more than {self.error_rate:g} error reports/s for this plant: "
                         "further reports are suppressed for a while (every rejected sample "
                         "is still counted in the model's 'rejected')",
-            )))
+            )
+        else:
+            return
+        if plant is None and not self._unknown_budget(plant_id, now):
+            return
+        out.errors.append((plant_id, fmt, report))
+
+    def _unknown_budget(self, plant_id: str, now: float) -> bool:
+        """Whether a report for an unknown plant may go out: its id is a plant id (else it
+        has no key to be published on) and the budget all unknown ids share is not spent.
+        Past that budget nothing is published for them, not even a rate_limited notice; a
+        stream of ever new ids thus costs at most `unknown_reports_per_s` reports."""
+        if plant_id not in self._unknown:  # only ids that are plant ids have a limiter
+            return False
+        shared = self._unknown_bucket
+        if shared is None:
+            shared = self._unknown_bucket = _TokenBucket(self.unknown_burst, now)
+        return shared.take(self.unknown_rate, self.unknown_burst, max(now, shared.stamp))
 
     # --- ingest -----------------------------------------------------------------------------
 
@@ -706,7 +847,8 @@ class Fleet:
                 self._reject(None, plant_id, ErrorReport(
                     code="unknown_plant", plant_id=None, field="plant_id",
                     expected="a registered plant (register first on …/register)",
-                    received=plant_id[:140], message=f"plant {plant_id!r} is not registered",
+                    received=plant_id[:140],  # an id is any key chunk here: keep it short
+                    message=f"plant {plant_id[:140]!r} is not registered",
                 ), now, result.out)
                 continue
             if encoding == codec.MSGPACK_ENCODING:
