@@ -52,6 +52,7 @@ from service._fleet import (
     Fleet,
     FleetFullError,
     IngestResult,
+    RegistrationRateError,
     SpecConflictError,
     UnknownPlantError,
     report_for,
@@ -129,7 +130,8 @@ class WyndaService:
         self.settings = settings or ServiceSettings()
         s = self.settings
         self.fleet = Fleet(max_plants=s.max_plants, error_reports_per_s=s.error_reports_per_s,
-                           error_burst=s.error_burst)
+                           error_burst=s.error_burst, register_rate_per_s=s.register_rate_per_s,
+                           register_burst=s.register_burst)
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[Any] = collections.deque()
@@ -447,11 +449,14 @@ class WyndaService:
         with self._lock:
             try:
                 outcome = self.fleet.register(plant_id, spec, replace=replace,
-                                              format=_payload_format(query))
+                                              format=_payload_format(query),
+                                              now=time.monotonic())
             except SpecConflictError as exc:
                 refusal = report_for(exc, plant_id, code="spec_conflict")
             except FleetFullError as exc:
                 refusal = report_for(exc, plant_id, code="over_limit")
+            except RegistrationRateError as exc:
+                refusal = report_for(exc, plant_id)  # rate_limited
             else:
                 snapshot = self.fleet.model(plant_id)
                 if outcome.created:
@@ -570,6 +575,15 @@ def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
         client.insert_json5("mode", '"client"')
         client.insert_json5("connect/endpoints", json.dumps([f"tcp/{host}:{match.group(2)}"]))
         client.insert_json5("scouting/multicast/enabled", "false")
+        # A router that requires passwords refuses a client without one: the outbound
+        # session logs in with the router's own credentials when its config has them.
+        for name in ("user", "password"):
+            try:
+                value = json.loads(config.get_json(f"transport/auth/usrpwd/{name}"))
+            except (zenoh.ZError, ValueError):
+                value = None
+            if isinstance(value, str) and value:
+                client.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(value))
         return zenoh.open(client)
     return session
 

@@ -138,6 +138,10 @@ class ServiceSettings(BaseSettings):
     )
     error_burst: int = Field(5, ge=1, description="token-bucket burst of those ErrorReports")
     max_plants: int = Field(100_000, ge=1, description="registrations beyond this are refused")
+    register_rate_per_s: float = Field(
+        1000.0, gt=0, allow_inf_nan=False,
+        description="new plants created per second at most (re-registering is free)")
+    register_burst: int = Field(10_000, ge=1, description="token-bucket burst of new plants")
     log_level: LogLevel = Field("INFO", description="DEBUG, INFO, WARNING or ERROR (any case)")
     stats_interval_s: float = Field(
         10.0, gt=0, allow_inf_nan=False, description="period of the throughput log line, s"

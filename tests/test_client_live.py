@@ -16,6 +16,7 @@ from _live import client_config, free_port, offline_observer, relative_error, wa
 
 from client import (
     ClientClosedError,
+    RateLimitedError,
     RemoteError,
     ServiceUnavailableError,
     SpecConflictError,
@@ -294,3 +295,20 @@ def test_constructor_arguments_are_checked() -> None:
         assert info.value.argument == field
     assert issubclass(UnknownPlantError, RemoteError)
 
+
+
+def test_a_registration_flood_is_rate_limited(tmp_path_factory: pytest.TempPathFactory) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = ServiceSettings(listen=[endpoint], data_dir=tmp_path_factory.mktemp("flood"),
+                               register_rate_per_s=0.01, register_burst=3)
+    spec = PlantSpec(n_states=1, n_params=1, dt=0.1)
+    with WyndaService(settings), WyndaClient(endpoint, timeout=10.0) as c:
+        c.wait_for_service()
+        for i in range(3):
+            c.register(f"flood-{i}", spec)
+        with pytest.raises(RateLimitedError) as info:
+            c.register("flood-3", spec)
+        assert info.value.code == "rate_limited"
+        assert "retry" in (info.value.expected or "")
+        c.register("flood-0", spec)  # re-registering an existing plant is free
+        assert sorted(c.models("flood-*")) == ["flood-0", "flood-1", "flood-2"]

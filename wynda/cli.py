@@ -92,6 +92,8 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--error-reports-per-s", "error_reports_per_s", "R", float),
     Flag("--error-burst", "error_burst", "N", int),
     Flag("--max-plants", "max_plants", "N", int),
+    Flag("--register-rate", "register_rate_per_s", "R", float),
+    Flag("--register-burst", "register_burst", "N", int),
     Flag("--stats-interval", "stats_interval_s", "S", float),
     Flag("--log-level", "log_level", "LEVEL"),
 )
