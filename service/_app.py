@@ -59,7 +59,7 @@ from service._fleet import (
 )
 from service._settings import ServiceSettings, zenoh_config
 from service._store import PlantRecord, Store
-from service.engine import ObserverBank, SnapshotError, WyNDAObserver
+from service.engine import DriftBank, DriftConfig, ObserverBank, SnapshotError, WyNDAObserver
 
 __all__ = ["WyndaService", "serve"]
 
@@ -594,7 +594,11 @@ def _warm_up() -> None:
     bank = ObserverBank(1, 1, capacity=1)
     slot = bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
                                   np.zeros(1), np.zeros(1)))
-    bank.step_rounds([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)), [0, 1])
+    step = bank.step_rounds([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)), [0, 1])
+    drift = DriftBank(1, 1, 1)  # the detectors' compiled loop too
+    drift.configure(slot, DriftConfig())
+    drift.update(bank, step.slots, step, np.zeros(1, dtype=np.int64), np.zeros(1),
+                 np.zeros((1, 1)), np.zeros((1, 1, 1)))
     bank.step([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)))
     bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
 
