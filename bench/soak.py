@@ -1,0 +1,427 @@
+"""Soak of the running wynda service: a fleet at 100 Hz per plant for a minute, twice.
+
+    .venv/bin/python bench/soak.py            # full: 1,000 and 10,000 plants, 60 s each, ~3 min
+    .venv/bin/python bench/soak.py --quick    # smoke run: 200 and 2,000 plants, 10 s each
+
+Phase 1: P1 plants x 100 Hz of single Samples (P1 x 100 messages/s). Phase 2: P2 other plants
+x 100 Hz in SampleBatches of 10 samples (P2 x 10 messages/s, P2 x 100 samples/s). Plants are
+(2, 6) with device Ψ, as in ``bench/service.py``; one service (``python -m wynda serve``, default
+settings apart from ``--listen`` and ``--data-dir``) serves both phases. Processes, ports and
+stops are those of ``bench/service.py`` (``_service_procs``): everything on 127.0.0.1, ports by
+binding port 0, multicast scouting off, a temporary data dir, every process stopped by its PID at
+the end, also on errors and Ctrl-C, every wait bounded. The devices are ``_soak_devices.py``
+processes (session.put, BLOCK); ``--devices`` splits each phase's plants over several.
+
+During a phase this process reads the service's ServiceStats every 0.5 s (queue depth, the
+counters) and its VmRSS every 2 s. After the phase it waits (bounded) until the queue is empty
+and samples_applied stands still. Per phase:
+
+* asked rate (plants x 100 Hz), offered rate (what the device processes managed to send; they
+  share the machine's cores with the service), sustained rate: the least-squares slope of
+  samples_applied over the polls between the end of the warm-up and the end of the phase.
+* RSS flat: growth between the end of the warm-up (the first RSS reading at or after it) and
+  the end of the phase < 5 %.
+* queue bounded: the largest polled queue_depth <= queue_capacity (queue_size).
+* drops. If the queue never overflowed (queue_dropped = 0), the load was below what the service
+  sustains and everything must be applied: dropped, rejected, gaps = 0 and applied = sent. If it
+  overflowed, the drops must be counted, not lost or kept in memory: after the drain every sent
+  sample is applied, rejected, a duplicate or in a dropped message (sent = applied + rejected
+  + duplicates + queue_dropped x K), gaps <= dropped samples, samples_rejected = 0; and a
+  recovery run at half the sustained rate on the same plants (their seq continuing) must then
+  add no drop and apply everything it sends. The holes a plant got after its last applied
+  sample of the overload show as gaps only with its next sample, i.e. in the recovery run:
+  once every plant has sent again, the gaps of both runs add up to the dropped samples.
+
+Warm-up: 15 s of the 60 s phases (quick: 3 s of 10 s). Exit status: 0 every criterion met, 2 some
+missed, 1 the benchmark itself failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import platform
+import shutil
+import signal
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _service_procs
+import numpy as np
+import zenoh
+from _service_common import N_PARAMS, N_STATES
+from _service_procs import BenchError, Child, ServiceProcess, endpoint
+
+from schemas.messages import ServiceStats
+
+
+def _load_service_bench() -> Any:
+    """``bench/service.py`` as a module (the name ``service`` is the wynda service package)."""
+    path = Path(__file__).resolve().parent / "service.py"
+    spec = importlib.util.spec_from_file_location("_bench_service", path)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+_bench = _load_service_bench()
+Report, register, log_findings, _k = (_bench.Report, _bench.register, _bench.log_findings,
+                                      _bench._k)
+
+DEVICES: Final = Path(__file__).resolve().parent / "_soak_devices.py"
+HZ: Final = 100.0
+STATS_S: Final = 0.5
+RSS_S: Final = 2.0
+RSS_GROWTH: Final = 0.05
+
+
+class DeviceChild(Child):
+    """A `Child` running ``_soak_devices.py`` instead of ``_service_roles.py``."""
+
+    def __init__(self, name: str, args: list[str], logs: Path) -> None:
+        roles = _service_procs.ROLES  # Child starts the module's ROLES script
+        _service_procs.ROLES = DEVICES
+        try:
+            super().__init__(name, args, logs)
+        finally:
+            _service_procs.ROLES = roles
+
+
+@dataclass
+class Run:
+    """One paced run of a set of device processes against the service."""
+
+    name: str
+    plants: int
+    K: int
+    msg_rate: float  # asked, messages/s over all devices
+    seconds: float
+    warmup: float
+    polls: list[tuple[float, ServiceStats]] = field(default_factory=list)
+    rss: list[tuple[float, int]] = field(default_factory=list)
+    before: ServiceStats | None = None
+    after: ServiceStats | None = None
+    sent: int = 0  # messages
+    first: float = 0.0
+    last: float = 0.0
+    max_backlog: int = 0
+    per_s: list[int] = field(default_factory=list)
+    drained: bool = False
+    drain_s: float = 0.0
+
+    @property
+    def asked(self) -> float:
+        return self.msg_rate * self.K
+
+    @property
+    def offered(self) -> float:
+        return self.sent * self.K / max(self.last - self.first, 1e-9)
+
+    @property
+    def sent_samples(self) -> int:
+        return self.sent * self.K
+
+    def delta(self, name: str) -> int:
+        assert self.before is not None
+        assert self.after is not None
+        return int(getattr(self.after, name) - getattr(self.before, name))
+
+    def sustained(self) -> float:
+        """Slope of samples_applied over the polls in [warm-up, end of the phase]."""
+        pts = [(t, s.samples_applied) for t, s in self.polls
+               if self.warmup <= t <= self.seconds + 1e-6]
+        if len(pts) < 3:
+            pts = [(t, s.samples_applied) for t, s in self.polls if t <= self.seconds + 1e-6]
+        if len(pts) < 2:
+            return float("nan")
+        t, a = np.array(pts, dtype=np.float64).T
+        return float(np.polyfit(t, a, 1)[0])
+
+    def rss_at_warmup(self) -> tuple[float, int]:
+        return next(((t, r) for t, r in self.rss if t >= self.warmup), self.rss[-1])
+
+    def rss_at_end(self) -> tuple[float, int]:
+        return [(t, r) for t, r in self.rss if t <= self.seconds + 1.0][-1]
+
+    @property
+    def max_depth(self) -> int:
+        return max((s.queue_depth for _, s in self.polls), default=0)
+
+
+class Soak:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        self.args = args
+        self.work = work
+        self.logs = work / "logs"
+        self.logs.mkdir()
+        self.children: list[Child] = []
+        self.svc: ServiceProcess | None = None
+
+    def stop_all(self) -> None:
+        for child in self.children:
+            child.stop()
+        if self.svc is not None:
+            self.svc.stop()
+
+    def start_devices(self, tag: str, lo: int, plants: int, K: int) -> list[tuple[Child, int]]:
+        """`--devices` processes over plants [lo, lo + plants): (child, its plant count)."""
+        assert self.svc is not None
+        n = max(1, min(self.args.devices, plants))
+        bounds = [lo + plants * k // n for k in range(n + 1)]
+        devs = []
+        for k in range(n):
+            count = bounds[k + 1] - bounds[k]
+            child = DeviceChild(f"{tag}-dev{k}", ["--connect", self.svc.endpoint, "--lo",
+                                                  str(bounds[k]), "--plants", str(count),
+                                                  "--K", str(K)], self.logs)
+            self.children.append(child)
+            devs.append((child, count))
+        for child, _ in devs:
+            ready = child.wait("ready", 300.0)
+            if not ready["spliced"]:
+                print(f"  {child.name}: payloads encoded by the codec (layout changed)",
+                      flush=True)
+        return devs
+
+    def run(self, devs: list[tuple[Child, int]], run: Run) -> Run:
+        """Send run.msg_rate messages/s for run.seconds, polling stats and RSS; then drain."""
+        svc = self.svc
+        assert svc is not None
+        for child, count in devs:
+            child.send(cmd="run", msg_rate=run.msg_rate * count / run.plants,
+                       seconds=run.seconds)
+        for child, _ in devs:
+            child.wait("prepared", 60.0)
+        run.before = svc.stats()
+        for child, _ in devs:
+            child.send(cmd="go")
+        t0 = time.monotonic()
+        run.rss.append((0.0, svc.rss()))
+        next_rss = RSS_S
+        tick = t0
+        while True:  # bounded: run.seconds + 0.5 s, one poll per 0.5 s
+            now = time.monotonic() - t0
+            if now >= run.seconds + 0.25:
+                break
+            if now >= next_rss - 0.01:
+                run.rss.append((now, svc.rss()))
+                next_rss += RSS_S
+            st = svc.stats()
+            run.polls.append((time.monotonic() - t0, st))
+            tick += STATS_S
+            time.sleep(max(0.0, tick - time.monotonic()))
+        run.rss.append((time.monotonic() - t0, svc.rss()))
+        done = [child.wait("done", 60.0) for child, _ in devs]
+        run.sent = sum(int(d["n"]) for d in done)
+        run.first = min(float(d["first"]) for d in done)
+        run.last = max(float(d["last"]) for d in done)
+        run.max_backlog = max(int(d["max_backlog"]) for d in done)
+        width = max(len(d["per_s"]) for d in done)
+        run.per_s = [sum(d["per_s"][k] for d in done if k < len(d["per_s"])) * run.K
+                     for k in range(width)]
+        ended = time.monotonic()
+        run.drained = svc.settle(self.args.drain_timeout)
+        run.drain_s = time.monotonic() - ended
+        run.after = svc.stats()
+        run.rss.append((time.monotonic() - t0, svc.rss()))
+        return run
+
+    def phase(self, name: str, lo: int, plants: int, K: int) -> tuple[Run, Run | None]:
+        assert self.svc is not None
+        args = self.args
+        elapsed, failed, why = register(self.svc, lo, lo + plants)
+        if failed:
+            raise BenchError(f"{name}: {failed} registrations failed, e.g. {why}")
+        print(f"{name}: registered {plants:,} plants in {elapsed:.1f} s", flush=True)
+        devs = self.start_devices(name.split()[0].lower(), lo, plants, K)
+        run = self.run(devs, Run(name, plants, K, plants * HZ / K, args.seconds, args.warmup))
+        print_run(run)
+        recovery = None
+        if run.delta("queue_dropped") > 0:
+            rate = 0.5 * run.sustained()
+            if rate == rate and rate > 0:
+                recovery = self.run(devs, Run(f"{name} recovery", plants, K, rate / K,
+                                              args.recovery_s, 0.0))
+                print_run(recovery)
+        for child, _ in devs:
+            child.stop()
+        return run, recovery
+
+    def soak(self, report: Any) -> None:
+        args = self.args
+        print(f"wynda soak{' (quick)' if args.quick else ''}: phase 1 {args.p1:,} plants x "
+              f"{HZ:g} Hz single Samples, phase 2 {args.p2:,} plants x {HZ:g} Hz in batches of "
+              f"{args.k2}, {args.seconds:g} s each (warm-up {args.warmup:g} s); ({N_STATES}, "
+              f"{N_PARAMS}) plants with device Ψ; {args.devices} device process(es) per phase; "
+              f"Python {platform.python_version()}, {os.cpu_count()} CPUs; logs in {self.logs}",
+              flush=True)
+        self.svc = ServiceProcess(endpoint(), self.work / "data", self.logs)
+        self.svc.start()
+        p1 = self.phase("Phase 1", 0, args.p1, 1)
+        p2 = self.phase("Phase 2", args.p1, args.p2, args.k2)
+        final = self.svc.stats()
+        self.svc.stop()
+        findings = log_findings(self.svc.log_path)
+        for run, recovery in (p1, p2):
+            phase_rows(report, run, recovery)
+        report.section("whole run")
+        report.row("service log warnings/errors", str(len(findings)), "0", not findings)
+        report.notes.append(
+            f"{final.samples_applied:,} samples applied, {final.queue_dropped:,} messages "
+            f"dropped, {final.gaps:,} gaps, {final.params_published:,} ParamUpdates published; "
+            f"the service stopped {self.svc.stop_s:.1f} s after SIGINT")
+        report.notes.append("queue depth is polled every 0.5 s (a sampled maximum); the "
+                            "queue's bound itself is enforced on every arrival")
+        report.notes.extend(f"service log: {line}" for line in findings[:10])
+
+
+def _mib(x: int) -> str:
+    return f"{x / 2**20:.1f}"
+
+
+def print_run(run: Run) -> None:
+    assert run.after is not None
+    print(f"{run.name}: asked {_k(run.asked)} samples/s ({_k(run.msg_rate)} msgs/s), offered "
+          f"{_k(run.offered)} samples/s (device backlog max {run.max_backlog:,} msgs), "
+          f"sustained {_k(run.sustained())} samples/s applied; queue max {run.max_depth:,}/"
+          f"{run.after.queue_capacity:,}; dropped {run.delta('queue_dropped'):,} msgs, rejected "
+          f"{run.delta('samples_rejected'):,}, dup {run.delta('duplicates'):,}, gaps "
+          f"{run.delta('gaps'):,}; applied {run.delta('samples_applied'):,} of "
+          f"{run.sent_samples:,} sent; drained {run.drain_s:.1f} s after the end"
+          f"{'' if run.drained else ' (NOT settled)'}", flush=True)
+    print(f"  offered samples per second: {[_k(x) for x in run.per_s[: int(run.seconds)]]}",
+          flush=True)
+    applied = [s.samples_applied for _, s in run.polls]
+    times = [t for t, _ in run.polls]
+    rates = [(b - a) / (t1 - t0) for a, b, t0, t1 in
+             zip(applied[:-1], applied[1:], times[:-1], times[1:], strict=True)
+             if t1 > t0]
+    per2 = [float(np.mean(rates[k : k + 4])) for k in range(0, len(rates), 4)]
+    print(f"  applied samples/s per 2 s: {[_k(x) for x in per2]}", flush=True)
+    print(f"  RSS MiB (t s): {', '.join(f'{_mib(r)} ({t:.0f})' for t, r in run.rss)}",
+          flush=True)
+    depth = [s.queue_depth for _, s in run.polls]
+    print(f"  queue depth, max per 2 s: {[max(depth[k : k + 4]) for k in range(0, len(depth), 4)]}",
+          flush=True)
+
+
+def phase_rows(report: Any, run: Run, recovery: Run | None) -> None:
+    assert run.after is not None
+    report.section(f"{run.name}: {run.plants:,} plants x {HZ:g} Hz, "
+                   f"{'single Samples' if run.K == 1 else f'batches of {run.K}'}, "
+                   f"{run.seconds:g} s")
+    sustained = run.sustained()
+    report.row("asked / offered by the devices", f"{_k(run.asked)} / {_k(run.offered)} samples/s")
+    kept_up = run.delta("queue_dropped") == 0
+    report.row("sustained (applied, slope after warm-up)", f"{_k(sustained)} samples/s = "
+               f"{sustained / run.asked:.0%} of asked"
+               + (" (kept up: capacity >= offered)" if kept_up else " (overloaded)"))
+    (tw, rw), (te, re) = run.rss_at_warmup(), run.rss_at_end()
+    growth = (re - rw) / rw
+    report.row(f"RSS growth warm-up end ({tw:.0f} s) -> end ({te:.0f} s)",
+               f"{growth:+.1%} ({_mib(rw)} -> {_mib(re)} MiB, max "
+               f"{_mib(max(r for _, r in run.rss))})", f"< {RSS_GROWTH:.0%}",
+               growth < RSS_GROWTH)
+    cap = run.after.queue_capacity
+    report.row("queue depth max (polled)", f"{run.max_depth:,} / {cap:,}", "<= queue_size",
+               run.max_depth <= cap)
+    dropped, rejected = run.delta("queue_dropped"), run.delta("samples_rejected")
+    gaps, dup, applied = run.delta("gaps"), run.delta("duplicates"), run.delta("samples_applied")
+    report.row("queue_dropped msgs / samples_rejected / gaps",
+               f"{dropped:,} / {rejected:,} / {gaps:,}",
+               "0 / 0 / 0" if dropped == 0 else "counted", None if dropped else
+               rejected == 0 and gaps == 0)
+    if dropped == 0:
+        report.row("  kept up: applied = sent", f"{applied:,} = {run.sent_samples:,}"
+                   + ("" if run.drained else " (not drained)"), "equal",
+                   applied == run.sent_samples and dup == 0)
+        return
+    counted = applied + rejected + dup + dropped * run.K
+    report.row("  overloaded: sent = applied + rej + dup + dropped x K",
+               f"{run.sent_samples:,} = {applied:,} + {rejected} + {dup} + "
+               f"{dropped:,} x {run.K}" + ("" if run.drained else " (not drained)"),
+               "equal", counted == run.sent_samples and run.drained)
+    report.row("  gaps <= dropped samples, rejected = 0", f"{gaps:,} <= {dropped * run.K:,}",
+               "yes", gaps <= dropped * run.K and rejected == 0)
+    if recovery is None:
+        report.row("  recovery at half the sustained rate", "not run", "0 drops", False)
+        return
+    # The holes a plant got at the end of the overload (after its last applied sample) show as
+    # gaps only when its next sample arrives: in the recovery run. Once every plant has sent
+    # again, the gaps of both runs together are exactly the dropped samples.
+    r_drop, r_gaps = recovery.delta("queue_dropped"), recovery.delta("gaps")
+    r_applied = recovery.delta("samples_applied")
+    everyone = recovery.sent >= recovery.plants
+    late_ok = gaps + r_gaps == dropped * run.K if everyone else gaps + r_gaps <= dropped * run.K
+    report.row(f"  recovery at {_k(recovery.asked)} samples/s, {recovery.seconds:g} s: "
+               "drops, applied", f"{r_drop}, {r_applied:,} of {recovery.sent_samples:,}",
+               "0, all", r_drop == 0 and r_applied == recovery.sent_samples)
+    report.row("  gaps of overload + recovery = dropped samples",
+               f"{gaps:,} + {r_gaps:,} = {gaps + r_gaps:,} vs {dropped * run.K:,}",
+               "equal" if everyone else "<=", late_ok)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="200 and 2,000 plants, 10 s phases: a smoke run under a minute")
+    parser.add_argument("--keep", action="store_true", help="keep the temporary directory")
+    parser.add_argument("--devices", type=int, default=1,
+                        help="device processes per phase (default 1; the machine's cores are "
+                        "shared with the service)")
+    parser.add_argument("--seconds", type=float, help="phase length (default 60; quick 10)")
+    args = parser.parse_args()
+    quick = args.quick
+    args.p1 = 200 if quick else 1_000
+    args.p2 = 2_000 if quick else 10_000
+    args.k2 = 10
+    args.seconds = args.seconds or (10.0 if quick else 60.0)
+    args.warmup = args.seconds / 4 if quick else min(15.0, args.seconds / 4)
+    args.warmup = max(args.warmup, min(3.0, args.seconds / 2))
+    args.recovery_s = 5.0 if quick else 10.0
+    args.drain_timeout = 30.0 if quick else 60.0
+    if args.devices < 1 or args.seconds <= 0:
+        parser.error("--devices must be >= 1 and --seconds > 0")
+
+    def on_term(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, on_term)
+    report = Report()
+    work = Path(tempfile.mkdtemp(prefix="wynda-bench-soak-"))
+    started = time.monotonic()
+    status = 0
+    soak = Soak(args, work)
+    try:
+        soak.soak(report)
+    except (BenchError, zenoh.ZError, KeyboardInterrupt) as exc:
+        print(f"soak failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if soak.svc is not None:
+            print(f"service log tail: {soak.svc.log_tail()}", file=sys.stderr)
+        status = 1
+    finally:
+        soak.stop_all()
+        if args.keep or status:
+            print(f"kept {work}", file=sys.stderr)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+    report.print()
+    print(f"total {time.monotonic() - started:.0f} s")
+    if status == 0 and any(r[3] == "FAIL" for r in report.rows):
+        status = 2
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
