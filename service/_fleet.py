@@ -108,6 +108,7 @@ def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAOb
     )
 
 
+@lru_cache(maxsize=1024)  # plants with equal settings share one (frozen) DriftConfig
 def drift_config(settings: DriftSettings) -> DriftConfig:
     """The engine's detector settings for a spec's DriftSettings (the rest keep the engine's
     calibrated defaults)."""
@@ -209,7 +210,7 @@ class Plant:
     limiter: _TokenBucket | None = None
     format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
     model_cache: tuple[tuple[object, ...], bytes] | None = None  # see Fleet.model_payload
-    alerts: list[DriftAlert] = field(default_factory=list)  # the last ALERT_HISTORY, oldest first
+    alerts: tuple[DriftAlert, ...] = ()  # the last ALERT_HISTORY, oldest first (shared when none)
     alert_count: int = 0  # alerts ever raised or cleared (changes the model's cache key)
     open_alert: str | None = None  # the alert_id of an alarm not yet cleared
     state_bytes: int = 0  # plant_state_bytes(n, p), counted against Fleet.max_state_bytes
@@ -715,7 +716,7 @@ class Fleet:
                 one.group.dirty[one.slot] = False
             return Checkpoint([_Entry(one.plant_id, one.spec, one.epoch, one.rejected,
                                       one.format, _GroupCopy.of(one.group, one.slot), 0,
-                                      tuple(one.alerts))
+                                      one.alerts)
                                for one in chosen])
         for plant_id in self.dirty:  # registry changes join the stepped plants' flags
             plant = self.plants.get(plant_id)
@@ -736,7 +737,7 @@ class Fleet:
                 if plant is not None:
                     entries.append(_Entry(plant.plant_id, plant.spec, plant.epoch,
                                           plant.rejected, plant.format, copy, slot,
-                                          tuple(plant.alerts)))
+                                          plant.alerts))
         return Checkpoint(entries)
 
     def restore(self, record: PlantRecord) -> Plant:
@@ -772,7 +773,7 @@ class Fleet:
             alerts = [DriftAlert.model_validate(item) for item in data["alerts"]]
         except ValueError as exc:
             raise SnapshotError("drift.alerts", str(exc)[:200]) from None
-        plant.alerts = alerts[-ALERT_HISTORY:]
+        plant.alerts = tuple(alerts[-ALERT_HISTORY:])
         plant.alert_count = len(plant.alerts)
         last = alerts[-1] if alerts else None
         # An alarm of an earlier epoch was abandoned by a reset: it is never cleared.
@@ -1039,7 +1040,7 @@ class Fleet:
             cleared=event.kind == "cleared")
         if alert.cleared:
             plant.open_alert = None
-        plant.alerts = [*plant.alerts[-(ALERT_HISTORY - 1):], alert]
+        plant.alerts = (*plant.alerts[-(ALERT_HISTORY - 1):], alert)
         plant.alert_count += 1
         self.dirty.add(plant.plant_id)
         out.alerts.append((plant.plant_id, plant.format, codec.encode(alert, plant.format)))

@@ -344,3 +344,17 @@ def test_no_false_alarm_on_stationary_runs(name: str) -> None:
     fleet.run(n_steps)
     assert not any(alarms(ev) for ev in fleet.events), [
         [(e.seq, e.statistic) for e in ev] for ev in fleet.events]
+
+
+def test_a_version_1_snapshot_is_restored(drift_traj: Trajectory) -> None:
+    """v1 kept the last seq itself (−1 for none); v2 keeps seq + 1 so that a zero row is a
+    fresh detector. A v1 snapshot restores to the same detector."""
+    fleet = Fleet([drift_traj], DriftConfig())
+    fleet.run(500)
+    slot = int(fleet.slots[0])
+    current = fleet.drift.snapshot(slot)
+    old = {**current, "version": 1, "state": current["state"].copy()}
+    old["state"][18] -= 1.0  # the last-seq slot as v1 wrote it
+    twin = DriftBank(fleet.n, fleet.p, capacity=1)
+    twin.restore(0, old)
+    assert plain(twin.snapshot(0)) == plain(current)

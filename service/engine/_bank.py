@@ -117,9 +117,13 @@ class ObserverBank:
     def _grow(self) -> None:
         old = self.capacity
         new = 2 * old
-        self._states = np.concatenate([self._states, np.zeros_like(self._states)])
-        self._configs = np.concatenate([self._configs, np.zeros_like(self._configs)])
-        self._occupied = np.concatenate([self._occupied, np.zeros(old, dtype=bool)])
+        # Copy into np.zeros arrays rather than concatenate: the new half's pages are mapped
+        # lazily and cost no memory until plants are added there.
+        for name in ("_states", "_configs", "_occupied"):
+            current = getattr(self, name)
+            grown = np.zeros((new, *current.shape[1:]), dtype=current.dtype)
+            grown[:old] = current
+            setattr(self, name, grown)
         self._free = list(range(new - 1, old - 1, -1)) + self._free
 
     def _check_observer(self, observer: object) -> WyNDAObserver:

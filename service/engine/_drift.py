@@ -99,7 +99,7 @@ ACTIONS: tuple[Action, ...] = ("alert", "inflate", "lower_lambda")
 #: benchmark's drifting MSD alarms in 24–69 ms on all 10 seeds (bench/drift.py).
 DEFAULT_THRESHOLDS: dict[str, float] = {"cusum": 8.0, "page_hinkley": 8.0, "glr": 7.0}
 SNAPSHOT_FORMAT = "wynda.drift"
-SNAPSHOT_VERSION = 1
+SNAPSHOT_VERSION = 2  # 2: the state's last-seq slot holds seq + 1 (v1 held seq, −1 = none)
 GLR_BLOCKS = 8  # K: onsets on a grid of the last K blocks (+ the current partial block)
 
 # config row
@@ -344,11 +344,13 @@ def _update_rows(  # pragma: no cover - compiled
         count = X[_S_COUNT]
         active = X[_S_ACTIVE] != 0.0
         # sampling interval, for change_t (the engine has no clock: it learns dt from t)
-        if X[_S_LAST_SEQ] >= 0.0 and seq[r] > X[_S_LAST_SEQ]:
-            step_dt = (t[r] - X[_S_LAST_T]) / (seq[r] - X[_S_LAST_SEQ])
+        # _S_LAST_SEQ holds seq + 1, so that an all-zero row is a fresh detector (and the
+        # unused capacity of a bank is never written: its pages stay unallocated).
+        if X[_S_LAST_SEQ] > 0.0 and seq[r] + 1.0 > X[_S_LAST_SEQ]:
+            step_dt = (t[r] - X[_S_LAST_T]) / (seq[r] + 1.0 - X[_S_LAST_SEQ])
             X[_S_DT] = step_dt if X[_S_DT] == 0.0 else 0.99 * X[_S_DT] + 0.01 * step_dt
         X[_S_LAST_T] = t[r]
-        X[_S_LAST_SEQ] = seq[r]
+        X[_S_LAST_SEQ] = seq[r] + 1.0
         # per-equation innovation variance: running mean first, then robust EW
         nve = X[_S_VE_N]
         for i in range(n):
@@ -527,9 +529,7 @@ class DriftBank:
         self._states = np.zeros((capacity, self._size))
         self._cfgs = np.zeros((capacity, CONFIG_SIZE))
         self._configs: list[DriftConfig | None] = [None] * capacity
-        self._saved_lambda: dict[int, float] = {}
-        for slot in range(capacity):
-            self._reset_row(slot)
+        self._saved_lambda: dict[int, float] = {}  # an all-zero row is a fresh detector
 
     @property
     def state_floats(self) -> int:
@@ -546,11 +546,13 @@ class DriftBank:
         old = self.capacity
         if capacity <= old:
             return
-        self._states = np.concatenate([self._states, np.zeros((capacity - old, self._size))])
-        self._cfgs = np.concatenate([self._cfgs, np.zeros((capacity - old, CONFIG_SIZE))])
+        # np.zeros maps fresh pages lazily: rows not yet used cost no memory until written.
+        states = np.zeros((capacity, self._size))
+        states[:old] = self._states
+        cfgs = np.zeros((capacity, CONFIG_SIZE))
+        cfgs[:old] = self._cfgs
+        self._states, self._cfgs = states, cfgs
         self._configs.extend([None] * (capacity - old))
-        for slot in range(old, capacity):
-            self._reset_row(slot)
 
     def _slot(self, slot: Any) -> int:
         if isinstance(slot, bool) or not isinstance(slot, int | np.integer) or not (
@@ -560,7 +562,6 @@ class DriftBank:
 
     def _reset_row(self, slot: int) -> None:
         self._states[slot] = 0.0
-        self._states[slot, _S_LAST_SEQ] = -1.0
 
     def configure(self, slot: int, config: DriftConfig) -> None:
         """Set the plant's drift settings (keeps its learned state; `clear` resets it)."""
@@ -739,8 +740,9 @@ class DriftBank:
         if set(data.keys()) != keys:
             raise SnapshotError("<root>", f"expected keys {sorted(keys)}, got "
                                 f"{sorted(data.keys())}")
-        if data["format"] != SNAPSHOT_FORMAT or data["version"] != SNAPSHOT_VERSION:
-            raise SnapshotError("format", f"expected {SNAPSHOT_FORMAT!r} v{SNAPSHOT_VERSION}")
+        if data["format"] != SNAPSHOT_FORMAT or data["version"] not in (1, SNAPSHOT_VERSION):
+            raise SnapshotError("format", f"expected {SNAPSHOT_FORMAT!r} v1 or "
+                                          f"v{SNAPSHOT_VERSION}")
         if (data["n_states"], data["n_params"]) != (self._n, self._p):
             raise SnapshotError("n_states", f"expected shape {(self._n, self._p)}")
         try:
@@ -751,6 +753,9 @@ class DriftBank:
                                 exc.argument != "state" else "state", str(exc)) from exc
         if not np.isfinite(state).all():
             raise SnapshotError("state", "non-finite value")
+        if data["version"] == 1:
+            state = state.copy()
+            state[_S_LAST_SEQ] += 1.0
         saved = data["saved_lambda"]
         if saved is not None and (isinstance(saved, bool) or not isinstance(saved, int | float)
                                   or not 0.0 < float(saved) <= 1.0):
