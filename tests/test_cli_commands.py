@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 from _live import free_port, wait_until
 
 from client import WyndaClient
@@ -205,3 +206,15 @@ def test_bad_arguments_are_reported_not_raised(argv: list[str], code: int, messa
     err = capsys.readouterr().err
     assert err.startswith("wynda: error:")
     assert message in err
+
+
+def test_models_without_a_service_is_an_error_not_an_empty_fleet(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.Config()
+    router.insert_json5("mode", '"router"')
+    router.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    router.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(router):
+        assert main(["models", "--connect", endpoint, "--timeout", "0.5"]) == 1
+    assert "no wynda service answered" in capsys.readouterr().err

@@ -237,6 +237,9 @@ def _add_models(commands: Subparsers) -> None:
 def _cmd_models(args: argparse.Namespace) -> int:
     with open_client(args) as client:
         found = client.models(args.pattern)
+        if not found and not client.services():  # "no plants" and "no service" differ
+            print("wynda: error: no wynda service answered", file=sys.stderr)
+            return 1
     if args.json:
         print_json([as_json(m) for m in found.values()])
         return 0
