@@ -83,10 +83,10 @@ import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -528,7 +528,10 @@ class Bench:
               f"failed {gets['failed']})", flush=True)
         return p50_s, p50_r, gets
 
-    def run(self, report: Report) -> None:
+    def log_tails(self) -> list[str]:
+        return [svc.log_tail() for svc in self.services]
+
+    def measure(self, report: Report) -> None:
         args, P = self.args, self.P
         print(f"wynda service benchmark{' (quick)' if args.quick else ''}: {P:,} plants of "
               f"({N_STATES}, {N_PARAMS}), N = {self.n_single:,} single samples x "
@@ -666,25 +669,45 @@ def main() -> int:
     args.run_timeout = 60.0 if quick else 180.0
     args.rss_window_s = 2.0 if quick else 12.0
 
+    return run_reported("benchmark", "wynda-bench-service-", args.keep,
+                        lambda work: Bench(args, work))
+
+
+class Measurement(Protocol):
+    """What `run_reported` runs: measures into a Report, stops its processes, shows logs."""
+
+    def measure(self, report: Report) -> None: ...
+
+    def stop_all(self) -> None: ...
+
+    def log_tails(self) -> list[str]: ...
+
+
+def run_reported(label: str, prefix: str, keep: bool,
+                 make: Callable[[Path], Measurement]) -> int:
+    """Run a measurement in a temporary work directory and print its report; the exit code:
+    0 all targets met, 1 it failed to run (every process stopped by its PID either way; the
+    directory kept), 2 a target was missed. SIGTERM stops it like Ctrl-C."""
+
     def on_term(signum: int, _frame: object) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, on_term)
     report = Report()
-    work = Path(tempfile.mkdtemp(prefix="wynda-bench-service-"))
+    work = Path(tempfile.mkdtemp(prefix=prefix))
     started = time.monotonic()
     status = 0
-    bench = Bench(args, work)
+    runner = make(work)
     try:
-        bench.run(report)
+        runner.measure(report)
     except (BenchError, zenoh.ZError, KeyboardInterrupt) as exc:
-        print(f"benchmark failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-        for svc in bench.services:
-            print(f"service log tail: {svc.log_tail()}", file=sys.stderr)
+        print(f"{label} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        for tail in runner.log_tails():
+            print(f"service log tail: {tail}", file=sys.stderr)
         status = 1
     finally:
-        bench.stop_all()
-        if args.keep or status:
+        runner.stop_all()
+        if keep or status:
             print(f"kept {work}", file=sys.stderr)
         else:
             shutil.rmtree(work, ignore_errors=True)

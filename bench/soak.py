@@ -42,10 +42,7 @@ import argparse
 import importlib.util
 import os
 import platform
-import shutil
-import signal
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,7 +53,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _service_procs
 import numpy as np
-import zenoh
 from _service_common import N_PARAMS, N_STATES
 from _service_procs import BenchError, Child, ServiceProcess, endpoint
 
@@ -258,7 +254,10 @@ class Soak:
             child.stop()
         return run, recovery
 
-    def soak(self, report: Any) -> None:
+    def log_tails(self) -> list[str]:
+        return [] if self.svc is None else [self.svc.log_tail()]
+
+    def measure(self, report: Any) -> None:
         args = self.args
         print(f"wynda soak{' (quick)' if args.quick else ''}: phase 1 {args.p1:,} plants x "
               f"{HZ:g} Hz single Samples, phase 2 {args.p2:,} plants x {HZ:g} Hz in batches of "
@@ -394,33 +393,8 @@ def main() -> int:
     if args.devices < 1 or args.seconds <= 0:
         parser.error("--devices must be >= 1 and --seconds > 0")
 
-    def on_term(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    signal.signal(signal.SIGTERM, on_term)
-    report = Report()
-    work = Path(tempfile.mkdtemp(prefix="wynda-bench-soak-"))
-    started = time.monotonic()
-    status = 0
-    soak = Soak(args, work)
-    try:
-        soak.soak(report)
-    except (BenchError, zenoh.ZError, KeyboardInterrupt) as exc:
-        print(f"soak failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-        if soak.svc is not None:
-            print(f"service log tail: {soak.svc.log_tail()}", file=sys.stderr)
-        status = 1
-    finally:
-        soak.stop_all()
-        if args.keep or status:
-            print(f"kept {work}", file=sys.stderr)
-        else:
-            shutil.rmtree(work, ignore_errors=True)
-    report.print()
-    print(f"total {time.monotonic() - started:.0f} s")
-    if status == 0 and any(r[3] == "FAIL" for r in report.rows):
-        status = 2
-    return status
+    return int(_bench.run_reported("soak", "wynda-bench-soak-", args.keep,
+                                   lambda work: Soak(args, work)))
 
 
 if __name__ == "__main__":
