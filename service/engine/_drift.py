@@ -638,12 +638,11 @@ class DriftBank:
         events = np.zeros(m, dtype=np.int64)
         stats = np.zeros(m)
         scores = np.zeros((m, p))
+        # The loop reads row r of each array only when ok[r]: refused rows may hold anything.
         ok = step.ok & np.isfinite(Psi_arr).all(axis=(1, 2))
         _update_rows(n, p, self._states, self._cfgs, slot_arr.astype(np.int64), ok,
-                     np.nan_to_num(step.innovation), np.nan_to_num(step.Gamma),
-                     np.nan_to_num(step.K_x), np.nan_to_num(Psi_arr),
-                     np.nan_to_num(step.theta_hat), seq_arr.astype(np.float64), t_arr,
-                     events, stats, scores)
+                     step.innovation, step.Gamma, step.K_x, Psi_arr, step.theta_hat,
+                     seq_arr.astype(np.float64), t_arr, events, stats, scores)
         out: list[DriftEvent] = []
         if not events.any():  # the common case: nothing to report or undo
             return out
