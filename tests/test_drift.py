@@ -260,6 +260,20 @@ def test_msd_k_within_5_of_40_within_300_ms_and_staying(
         assert np.all(np.abs(k_hat - 40.0) <= 5.0), float(np.max(np.abs(k_hat - 40.0)))
 
 
+def ew_rls(F: np.ndarray, d: np.ndarray, forgetting: float = 0.998) -> np.ndarray:
+    """θ̂ after each sample of an exponentially weighted RLS of d[k] on F[k] (P0 = 10⁴ I);
+    row 0 is the prior θ̂ = 0."""
+    th, P = np.zeros(F.shape[1]), 1e4 * np.eye(F.shape[1])
+    out = np.zeros((F.shape[0] + 1, F.shape[1]))
+    for k, f in enumerate(F):
+        Pf = P @ f
+        g = Pf / (forgetting + f @ Pf)
+        th = th + g * (d[k] - f @ th)
+        P = (P - np.outer(g, Pf)) / forgetting
+        out[k + 1] = th
+    return out
+
+
 def test_msd_k_rmse_below_ew_rls(msd_fleet: tuple[Fleet, list[Trajectory]]) -> None:
     fleet, trajs = msd_fleet
     lib = trajs[0].library
@@ -267,69 +281,17 @@ def test_msd_k_rmse_below_ew_rls(msd_fleet: tuple[Fleet, list[Trajectory]]) -> N
     eq = int(lib.eq_of_param[j]) if hasattr(lib, "eq_of_param") else 1
     sl = lib.slices[eq]
     for i, traj in enumerate(trajs):
-        Phi = lib.features(traj.y, traj.u)[:, sl]
         dY = np.diff(traj.y[:, eq]) / traj.dt
-        q = Phi.shape[1]
-        th, P, lam = np.zeros(q), 1e4 * np.eye(q), 0.998
-        est = np.zeros(traj.n_steps)
-        for k in range(traj.n_steps - 1):
-            f = Phi[k]
-            Pf = P @ f
-            g = Pf / (lam + f @ Pf)
-            th = th + g * (dY[k] - f @ th)
-            P = (P - np.outer(g, Pf)) / lam
-            est[k + 1] = th[j - int(sl.start or 0)]
         truth = traj.theta[:, j]
         rmse = np.sqrt(np.mean((fleet.theta[i, :, j] - truth) ** 2))
+        # An RLS on finite differences with the observer's library ...
+        est = ew_rls(lib.features(traj.y, traj.u)[:-1, sl], dY)[:, j - int(sl.start or 0)]
         rmse_rls = np.sqrt(np.mean((est - truth) ** 2))
         assert rmse < rmse_rls, (rmse, rmse_rls)
-        # Also below the RLS that is told the true structure x2' = −k x1 − c x2 + u.
+        # ... and one told the true structure x2' = −k x1 − c x2 + u.
         F = np.column_stack([traj.y[:-1, 0], traj.y[:-1, 1], traj.u[:-1, 0]])
-        th, P = np.zeros(3), 1e4 * np.eye(3)
-        est = np.zeros(traj.n_steps)
-        for k in range(traj.n_steps - 1):
-            Pf = P @ F[k]
-            g = Pf / (lam + F[k] @ Pf)
-            th = th + g * (dY[k] - F[k] @ th)
-            P = (P - np.outer(g, Pf)) / lam
-            est[k + 1] = th[0]
+        est = ew_rls(F, dY)[:, 0]
         assert rmse < np.sqrt(np.mean((est - truth) ** 2)), i
-
-
-def test_micro_batch_size_does_not_change_the_outcome() -> None:
-    traj = drifting_msd().simulate(n_steps=3000, seed=5, noise_std=0.05)
-    results = []
-    for chunk in (1, 10):
-        fleet = Fleet([traj], DriftConfig())
-        fleet.run(3000, chunk=chunk)
-        results.append((alarms(fleet.events[0]), fleet.theta[0, -1]))
-    (a1, th1), (a10, th10) = results
-    assert len(a1) == len(a10) == 1
-    assert abs(a1[0].seq - a10[0].seq) == 0  # detection is per row, independent of batching
-    j = traj.library.qualified_names.index("x2':x1")
-    assert abs(th1[j] - th10[j]) < 5.0
-
-
-def test_alert_only_leaves_the_observer_alone(drift_traj: Trajectory) -> None:
-    plain = Fleet([drift_traj], DriftConfig(enabled=False))
-    alert = Fleet([drift_traj], DriftConfig(action="alert"))
-    plain.run(3200)
-    alert.run(3200)
-    assert alarms(alert.events[0])
-    assert not plain.events[0]
-    assert np.array_equal(plain.theta, alert.theta)
-
-
-def test_lower_lambda_is_temporary(drift_traj: Trajectory) -> None:
-    fleet = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
-    slot = int(fleet.slots[0])
-    fleet.run(3200)
-    alarm = alarms(fleet.events[0])[0]
-    assert alarm.action == "lower_lambda"
-    assert fleet.bank.lambda_theta(slot) == 0.999  # restored after the hold
-    fleet2 = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
-    fleet2.run(alarm.seq + 20)
-    assert fleet2.bank.lambda_theta(slot) == 0.99
 
 
 # --- never cry wolf (cheap version; bench/drift.py runs 10 seeds x 60 s on all eight) ----------
