@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -59,40 +60,48 @@ class ParamSeries(NamedTuple):
 class Recording:
     """ParamUpdates and DriftAlerts per plant, in the order they were added.
 
-    Not thread-safe: feed it from one thread (e.g. the worker draining a subscriber's queue).
+    Thread-safe: `add_param` and `add_alert` can be given straight to subscriptions (each
+    runs its callbacks on a thread of its own) while another thread reads or saves.
     """
 
     def __init__(self) -> None:
         self._params: dict[str, list[ParamUpdate]] = {}
         self._alerts: dict[str, list[DriftAlert]] = {}
+        self._lock = threading.Lock()
 
     def add_param(self, update: ParamUpdate) -> None:
         """Record one ParamUpdate (under its plant_id)."""
         if not isinstance(update, ParamUpdate):
             raise InvalidArgumentError("update", "a ParamUpdate", type(update).__name__)
-        self._params.setdefault(update.plant_id, []).append(update)
+        with self._lock:
+            self._params.setdefault(update.plant_id, []).append(update)
 
     def add_alert(self, alert: DriftAlert) -> None:
         """Record one DriftAlert (raised or cleared)."""
         if not isinstance(alert, DriftAlert):
             raise InvalidArgumentError("alert", "a DriftAlert", type(alert).__name__)
-        self._alerts.setdefault(alert.plant_id, []).append(alert)
+        with self._lock:
+            self._alerts.setdefault(alert.plant_id, []).append(alert)
 
     @property
     def plant_ids(self) -> list[str]:
         """Every plant with at least one message, sorted."""
-        return sorted(set(self._params) | set(self._alerts))
+        with self._lock:
+            return sorted(set(self._params) | set(self._alerts))
 
     def __len__(self) -> int:
-        return sum(map(len, self._params.values())) + sum(map(len, self._alerts.values()))
+        with self._lock:
+            return sum(map(len, self._params.values())) + sum(map(len, self._alerts.values()))
 
     def updates(self, plant_id: str) -> list[ParamUpdate]:
         """The plant's ParamUpdates (empty if none)."""
-        return list(self._params.get(plant_id, ()))
+        with self._lock:
+            return list(self._params.get(plant_id, ()))
 
     def alerts(self, plant_id: str) -> list[DriftAlert]:
         """The plant's DriftAlerts (empty if none)."""
-        return list(self._alerts.get(plant_id, ()))
+        with self._lock:
+            return list(self._alerts.get(plant_id, ()))
 
     def series(self, plant_id: str) -> ParamSeries:
         """The plant's estimates as arrays; InvalidArgumentError if it has no ParamUpdate.
@@ -100,7 +109,7 @@ class Recording:
         Updates of different parameter counts (a re-registration with another library) cannot
         be stacked: only those of the latest epoch are returned then.
         """
-        updates = self._params.get(plant_id)
+        updates = self.updates(plant_id)
         if not updates:
             raise InvalidArgumentError(
                 "plant_id", "a plant with recorded ParamUpdates", repr(plant_id))
@@ -125,7 +134,7 @@ class Recording:
         with out.open("wb") as f:
             f.write(json.dumps({"format": _FORMAT, "version": _VERSION}).encode() + b"\n")
             for plant_id in self.plant_ids:
-                for msg in [*self._params.get(plant_id, ()), *self._alerts.get(plant_id, ())]:
+                for msg in [*self.updates(plant_id), *self.alerts(plant_id)]:
                     name = type(msg).__name__
                     f.write(b'{"type":"' + name.encode() + b'","message":'
                             + codec.encode(msg, "json") + b"}\n")

@@ -12,7 +12,6 @@ import json
 import math
 import queue
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any, TypeAlias
@@ -124,16 +123,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                              noise_std=args.noise, duration_s=args.duration, drift=drift,
                              id_prefix=args.id_prefix)
     streamer = Streamer(plants, batch=args.batch, speed=args.speed)
-    recording = Recording()
-    lock = threading.Lock()
-
-    def keep(message: ParamUpdate | DriftAlert) -> None:
-        with lock:
-            if isinstance(message, ParamUpdate):
-                recording.add_param(message)
-            else:
-                recording.add_alert(message)
-
+    recording = Recording()  # thread-safe: the subscriptions feed it directly
     if args.record is not None and not args.record.parent.is_dir():
         print(f"wynda: error: --record: {args.record.parent} is not a directory",
               file=sys.stderr)
@@ -144,8 +134,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             register_fresh(client, plant)
         if args.record is not None:
             pattern = plants[0].plant_id.rsplit("-", 1)[0] + "-*"
-            client.subscribe_params(pattern, keep)
-            client.subscribe_alerts(pattern, keep)
+            client.subscribe_params(pattern, recording.add_param)
+            client.subscribe_alerts(pattern, recording.add_alert)
             time.sleep(0.3)  # let the subscriptions reach the router
         with progress(f"{args.system} × {len(plants)}", streamer.total_samples) as update:
             report = streamer.run(client, realtime=not args.fast,
@@ -153,8 +143,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if args.record is not None:
             time.sleep(1.0)  # the last updates are in flight
     if args.record is not None:
-        with lock:
-            recording.save(args.record)
+        recording.save(args.record)
     summary = {"system": args.system, "plants": len(plants), "samples": report.samples,
                "messages": report.messages, "elapsed_s": round(report.elapsed_s, 3),
                "samples_per_s": round(report.samples_per_s, 1),

@@ -28,16 +28,19 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
 from client import WyndaClient
 from client.simulate import SimulatedPlant, Streamer, simulated_fleet
 from client.systems import SYSTEMS
-from schemas.messages import DriftAlert, ModelSnapshot, ParamUpdate
+from schemas.messages import DriftAlert, ModelSnapshot
 from wynda._commands import register_fresh
 from wynda._output import as_json, console, print_json, print_table, progress
+
+if TYPE_CHECKING:
+    from client.plots import Recording
 
 __all__ = ["DemoResult", "ParameterRow", "add_demo", "run_demo"]
 
@@ -150,26 +153,6 @@ class _Throughput:
         return t[1:], np.diff(n) / np.diff(t)
 
 
-class _Inbox:
-    """ParamUpdates and DriftAlerts from the subscriptions' threads, into one Recording."""
-
-    def __init__(self) -> None:
-        from client.plots import Recording  # matplotlib: only when the demo runs
-
-        self.recording = Recording()
-        self.alerts: list[DriftAlert] = []
-        self._lock = threading.Lock()
-
-    def param(self, update: ParamUpdate) -> None:
-        with self._lock:
-            self.recording.add_param(update)
-
-    def alert(self, alert: DriftAlert) -> None:
-        with self._lock:
-            self.recording.add_alert(alert)
-            self.alerts.append(alert)
-
-
 def run_demo(*, out_dir: Path, duration_s: float = DEFAULT_DURATION_S,
              per_system: int = 2, seed: int = 0, data_dir: Path | None = None,
              show_progress: bool = True) -> DemoResult:
@@ -184,14 +167,16 @@ def run_demo(*, out_dir: Path, duration_s: float = DEFAULT_DURATION_S,
     with tempfile.TemporaryDirectory(prefix="wynda-demo-") as scratch:
         settings = ServiceSettings(listen=[endpoint], data_dir=data_dir or Path(scratch),
                                    log_level="WARNING", stats_interval_s=3600.0)
-        inbox = _Inbox()
+        from client.plots import Recording  # matplotlib: only when the demo runs
+
+        recording = Recording()
         started = time.monotonic()
         with WyndaService(settings) as service, WyndaClient(endpoint, timeout=10.0) as client:
             client.wait_for_service()
             for plant in plants:
                 register_fresh(client, plant)
-            client.subscribe_params("*", inbox.param)
-            client.subscribe_alerts("*", inbox.alert)
+            client.subscribe_params("*", recording.add_param)
+            client.subscribe_alerts("*", recording.add_alert)
             time.sleep(0.3)  # let the subscriptions reach the router before data flows
             with _Throughput(lambda: service.counters.applied) as meter:
                 if show_progress:
@@ -206,8 +191,9 @@ def run_demo(*, out_dir: Path, duration_s: float = DEFAULT_DURATION_S,
         elapsed = time.monotonic() - started
     rows = _rows(plants, models)
     drifting = [p for p in plants if p.t_change is not None]
-    files = _plots(out_dir, plants, drifting, inbox, meter)
-    return DemoResult(rows=rows, alerts=list(inbox.alerts), files=files, samples=report.samples,
+    files = _plots(out_dir, plants, drifting, recording, meter)
+    alerts = [alert for pid in recording.plant_ids for alert in recording.alerts(pid)]
+    return DemoResult(rows=rows, alerts=alerts, files=files, samples=report.samples,
                       plants=len(plants), elapsed_s=elapsed,
                       drifting=[p.plant_id for p in drifting])
 
@@ -220,14 +206,14 @@ def _settled(client: WyndaClient, plants: Sequence[SimulatedPlant]) -> dict[str,
 
 
 def _plots(out_dir: Path, plants: Sequence[SimulatedPlant], drifting: Sequence[SimulatedPlant],
-           inbox: _Inbox, meter: _Throughput) -> list[Path]:
+           recording: Recording, meter: _Throughput) -> list[Path]:
     from client.plots import plot_convergence, plot_drift, plot_throughput
 
     firsts: dict[str, SimulatedPlant] = {}
     for plant in plants:
         firsts.setdefault(plant.system_name, plant)
     files = [plot_convergence(
-        inbox.recording, {p.plant_id: p.theta for p in firsts.values() if p.t_change is None},
+        recording, {p.plant_id: p.theta for p in firsts.values() if p.t_change is None},
         out_dir / "convergence.png", {p.plant_id: p.term_names for p in firsts.values()},
         title="parameter convergence (θ̂ ± 2σ; truth dashed)")]
     for plant in drifting[:1]:
@@ -235,7 +221,7 @@ def _plots(out_dir: Path, plants: Sequence[SimulatedPlant], drifting: Sequence[S
         assert after is not None
         assert plant.t_change is not None
         j = int(np.argmax(np.abs(after - plant.theta)))  # the term that drifts most
-        files.append(plot_drift(inbox.recording, plant.plant_id, plant.theta, after,
+        files.append(plot_drift(recording, plant.plant_id, plant.theta, after,
                                 plant.t_change, None, out_dir / "drift.png", term=j,
                                 term_names=plant.term_names))
     times, rates = meter.rates()
