@@ -294,6 +294,42 @@ def test_msd_k_rmse_below_ew_rls(msd_fleet: tuple[Fleet, list[Trajectory]]) -> N
         assert rmse < np.sqrt(np.mean((est - truth) ** 2)), i
 
 
+def test_micro_batch_size_does_not_change_the_outcome() -> None:
+    traj = drifting_msd().simulate(n_steps=3000, seed=5, noise_std=0.05)
+    results = []
+    for chunk in (1, 10):
+        fleet = Fleet([traj], DriftConfig())
+        fleet.run(3000, chunk=chunk)
+        results.append((alarms(fleet.events[0]), fleet.theta[0, -1]))
+    (a1, th1), (a10, th10) = results
+    assert len(a1) == len(a10) == 1
+    assert abs(a1[0].seq - a10[0].seq) == 0  # detection is per row, independent of batching
+    j = traj.library.qualified_names.index("x2':x1")
+    assert abs(th1[j] - th10[j]) < 5.0
+
+
+def test_alert_only_leaves_the_observer_alone(drift_traj: Trajectory) -> None:
+    plain = Fleet([drift_traj], DriftConfig(enabled=False))
+    alert = Fleet([drift_traj], DriftConfig(action="alert"))
+    plain.run(3200)
+    alert.run(3200)
+    assert alarms(alert.events[0])
+    assert not plain.events[0]
+    assert np.array_equal(plain.theta, alert.theta)
+
+
+def test_lower_lambda_is_temporary(drift_traj: Trajectory) -> None:
+    fleet = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
+    slot = int(fleet.slots[0])
+    fleet.run(3200)
+    alarm = alarms(fleet.events[0])[0]
+    assert alarm.action == "lower_lambda"
+    assert fleet.bank.lambda_theta(slot) == 0.999  # restored after the hold
+    fleet2 = Fleet([drift_traj], DriftConfig(action="lower_lambda", hold=200, lambda_low=0.99))
+    fleet2.run(alarm.seq + 20)
+    assert fleet2.bank.lambda_theta(slot) == 0.99
+
+
 # --- never cry wolf (cheap version; bench/drift.py runs 10 seeds x 60 s on all eight) ----------
 
 
