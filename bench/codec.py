@@ -2,6 +2,7 @@
 
     python bench/codec.py            # full
     python bench/codec.py --quick    # a few seconds, for smoke runs
+    python bench/codec.py --tiny     # only checks that it runs; add --json PATH for the report
 
 For a (2, 6) plant without a library (every sample carries Ψ), prints per case the median time
 of `--repeats` timed runs (each of many calls) and the spread of those runs (min-max), in µs:
@@ -34,6 +35,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# _results from here, after the root: bench/service.py must not shadow the service package.
+sys.path.append(str(Path(__file__).resolve().parent))
+
+from _results import Results, add_output_args, command_line
 
 from schemas import codec
 from schemas.codec import (
@@ -197,12 +202,13 @@ def _not_canonical(payload: bytes, layout: SampleLayout) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer, shorter runs")
+    add_output_args(parser)
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per case")
     args = parser.parse_args(argv)
-    repeats = args.repeats or (5 if args.quick else 21)
-    single_calls = 2_000 if args.quick else 20_000
-    batch_calls = 5 if args.quick else 40
+    started = time.perf_counter()
+    repeats = args.repeats or (1 if args.tiny else 5 if args.quick else 21)
+    single_calls = 50 if args.tiny else 2_000 if args.quick else 20_000
+    batch_calls = 1 if args.tiny else 5 if args.quick else 40
     K = 1000
     print(f"wynda codec benchmark — Python {platform.python_version()}, numpy {np.__version__}, "
           f"{platform.machine()}; (2, 6) plant, batch K = {K}; median [min-max] of {repeats} runs")
@@ -210,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     print("-" * len(header))
     results: dict[tuple[str, str, str], float] = {}
+    report = Results("codec", "Codec: decode and encode, msgpack and JSON", command_line(),
+                     how=f"(2, 6) plant, Ψ sent by the device, batch K = {K}; median of "
+                         f"{repeats} timed runs of many calls each [min-max], gc off")
+    table = report.section("µs per message or per sample (column unit), msgpack", ["JSON"])
     for (case, path), by_format in cases(K).items():
         per, unit = per_call(case, path)
         per = per or K
@@ -226,6 +236,13 @@ def main(argv: list[str] | None = None) -> int:
             results[(case, path, fmt)] = median
             cells.append(f"{median:8.3f} [{low:7.3f}-{high:7.3f}]")
         print(f"{case:19s} {path:25s} {cells[0]:>24s} {cells[1]:>24s}  {unit}")
+        target = TARGETS.get((case, path))
+        got = results.get((case, path, "msgpack"))
+        table.row(f"{case}, {path} ({unit})", " ".join(cells[0].split()),
+                  peers={"JSON": " ".join(cells[1].split())},
+                  target="" if target is None else f"≤ {target} µs",
+                  ok=None if target is None or got is None else got <= target,
+                  value=None if got is None else got * 1e-6)
     print()
     before = results[("decode 100-batch", "general fast path", "msgpack")]
     after = results[("decode 100-batch", "decode_samples_fast", "msgpack")]
@@ -237,7 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         got = results[(case, path, "msgpack")]
         verdict = "meets" if got <= target else "misses"
         print(f"target {case}, {path}, msgpack: ≤ {target} µs — {got:.3f} µs ({verdict})")
-    return 0
+    report.notes.append(f"{WORKER_K}-sample batch with Ψ as the worker decodes it: "
+                        f"{after / WORKER_K:.3f} µs/sample with the positional parser, "
+                        f"{before / WORKER_K:.3f} µs/sample with the general fast path")
+    report.elapsed_s = time.perf_counter() - started
+    if args.json:
+        report.save(args.json)
+    return 2 if report.failed else 0
 
 
 if __name__ == "__main__":

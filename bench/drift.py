@@ -2,6 +2,7 @@
 
     python bench/drift.py            # full: 10 seeds x 60 s per system, noise 0.05 and 0.1
     python bench/drift.py --quick    # 3 seeds x 10 s, for smoke runs
+    python bench/drift.py --tiny     # 1 seed, cusum only: checks that it runs
 
 Every run goes through the service's path: an `ObserverBank` (one plant per seed) stepped in
 micro-batches of `--chunk` samples by `step_rounds`, then `DriftBank.update` on the results, so
@@ -24,6 +25,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# _results from here, after the root: bench/service.py must not shadow the service package.
+sys.path.append(str(Path(__file__).resolve().parent))
+
+from _results import Results, add_output_args, command_line
 
 from client.systems import SYSTEMS, BenchmarkSystem, Trajectory, drifting_msd
 from service.engine import DriftBank, DriftConfig, DriftEvent, ObserverBank, WyNDAObserver
@@ -123,7 +128,30 @@ def ew_rls_physical_k(traj: Trajectory, forgetting: float = 0.998) -> np.ndarray
     return -_ew_rls(F, np.diff(traj.y[:, 1]) / traj.dt, forgetting)[:, 0]
 
 
-def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) -> list[str]:
+@dataclass
+class SeedResult:
+    """One drifting-MSD seed: latencies in ms, RMSEs in N/m."""
+
+    seed: int
+    alarm_ms: float
+    change_ms: float
+    within5_ms: float
+    k_rmse: float
+    rls_rmse: float
+    rls_phys_rmse: float
+    top_alarm: str
+    top_clear: str
+    early: int
+
+    def line(self) -> str:
+        return (f"{self.seed:>4} {self.alarm_ms:8.0f} {self.change_ms:9.0f} "
+                f"{self.within5_ms:9.0f} {self.k_rmse:8.2f} {self.rls_rmse:8.2f} "
+                f"{self.rls_phys_rmse:9.2f} {self.top_alarm:>9} {self.top_clear:>9} "
+                f"{self.early:>6}")
+
+
+def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig
+               ) -> list[SeedResult]:
     system = drifting_msd()
     trajs = [system.simulate(seed=s, noise_std=noise) for s in seeds]
     run = run_fleet(trajs, config, chunk)
@@ -131,7 +159,7 @@ def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) 
     j = names.index("x2':x1")
     k_change = system.switch_step(trajs[0].t)
     dt = system.dt
-    lines = []
+    out = []
     for i, (traj, events) in enumerate(zip(trajs, run.events, strict=True)):
         k_hat = -run.theta[i, :, j]
         alarms = [e for e in events if e.kind == "alarm" and e.seq >= k_change]
@@ -142,16 +170,28 @@ def drift_case(seeds: list[int], noise: float, chunk: int, config: DriftConfig) 
         within = (bad[-1] + 1) * dt * 1e3 if bad.size else 0.0
         rls = -ew_rls(traj)[:, j]
         truth = -traj.theta[:, j]
-        rmse = float(np.sqrt(np.mean((k_hat - truth) ** 2)))
-        rmse_rls = float(np.sqrt(np.mean((rls - truth) ** 2)))
-        rmse_phys = float(np.sqrt(np.mean((ew_rls_physical_k(traj) - truth) ** 2)))
-        top_alarm = names[alarms[0].order[0]] if alarms else "-"
-        top_clear = names[cleared[0].order[0]] if cleared else "-"
-        change = (alarms[0].change_seq - k_change) * dt * 1e3 if alarms else float("nan")
-        lines.append(
-            f"{seeds[i]:>4} {latency:8.0f} {change:9.0f} {within:9.0f} {rmse:8.2f} "
-            f"{rmse_rls:8.2f} {rmse_phys:9.2f} {top_alarm:>9} {top_clear:>9} {len(early):>6}")
-    return lines
+        out.append(SeedResult(
+            seed=seeds[i], alarm_ms=latency,
+            change_ms=(alarms[0].change_seq - k_change) * dt * 1e3 if alarms else float("nan"),
+            within5_ms=float(within),
+            k_rmse=float(np.sqrt(np.mean((k_hat - truth) ** 2))),
+            rls_rmse=float(np.sqrt(np.mean((rls - truth) ** 2))),
+            rls_phys_rmse=float(np.sqrt(np.mean((ew_rls_physical_k(traj) - truth) ** 2))),
+            top_alarm=names[alarms[0].order[0]] if alarms else "-",
+            top_clear=names[cleared[0].order[0]] if cleared else "-",
+            early=len(early)))
+    return out
+
+
+def _span(values: list[float], fmt: str = ".0f") -> str:
+    """min-max of the seeds (NaN shown as 'none' when every seed lacks it)."""
+    finite = [v for v in values if v == v]
+    if not finite:
+        return "none"
+    missing = len(values) - len(finite)
+    lo, hi = min(finite), max(finite)
+    text = f"{lo:{fmt}}" if lo == hi else f"{lo:{fmt}}–{hi:{fmt}}"
+    return text + (f" ({missing} missed)" if missing else "")
 
 
 def false_alarm_case(system: BenchmarkSystem, seeds: list[int], seconds: float, noise: float,
@@ -169,34 +209,78 @@ def false_alarm_case(system: BenchmarkSystem, seeds: list[int], seconds: float, 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="3 seeds, 10 s stationary runs")
+    add_output_args(parser)
     parser.add_argument("--chunk", type=int, default=10, help="micro-batch size (samples)")
     parser.add_argument("--detector", default=None, help="cusum | page_hinkley | glr (default all)")
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--seeds", type=int, default=None)
     args = parser.parse_args(argv)
-    seeds = list(range(args.seeds or (3 if args.quick else 10)))
-    seconds = args.seconds or (10.0 if args.quick else 60.0)
-    detectors = [args.detector] if args.detector else ["cusum", "page_hinkley", "glr"]
+    begun = time.perf_counter()
+    seeds = list(range(args.seeds or (1 if args.tiny else 3 if args.quick else 10)))
+    seconds = args.seconds or (1.0 if args.tiny else 10.0 if args.quick else 60.0)
+    detectors = [args.detector] if args.detector else (
+        ["cusum"] if args.tiny else ["cusum", "page_hinkley", "glr"])
+    systems = dict(list(SYSTEMS.items())[:2]) if args.tiny else SYSTEMS
+    results = Results(
+        "drift", "Drift alerts on the drifting MSD, false alarms on stationary plants",
+        command_line(),
+        how=f"the service's path (ObserverBank + DriftBank in micro-batches of {args.chunk} "
+            f"samples), author's observer settings, action inflate; {len(seeds)} seeds, "
+            f"min–max over the seeds; baselines EW-RLS (forgetting 0.998) on finite "
+            f"differences, same data")
     for det in detectors:
         config = replace(DriftConfig(), detector=det)  # type: ignore[arg-type]
         print(f"\n== drifting MSD, noise 0.05, detector {det}, action inflate, chunk {args.chunk}")
         print("seed  alarm_ms change_ms within5_ms  k_rmse  rls_rmse rls_phys  top@alarm "
               "top@clear early")
         started = time.perf_counter()
-        for line in drift_case(seeds, 0.05, args.chunk, config):
-            print(line)
+        seed_results = drift_case(seeds, 0.05, args.chunk, config)
+        for r in seed_results:
+            print(r.line())
         print(f"({time.perf_counter() - started:.1f} s)")
+        alarm = [r.alarm_ms for r in seed_results]
+        within = [r.within5_ms for r in seed_results]
+        ours = [r.k_rmse for r in seed_results]
+        rls = [r.rls_rmse for r in seed_results]
+        phys = [r.rls_phys_rmse for r in seed_results]
+        sec = results.section(f"drifting MSD (k 84 → 40 N/m at 2.5 s), noise 0.05, detector {det}",
+                              ["EW-RLS, same library", "EW-RLS, true structure"])
+        sec.row("alarm latency after the change, ms", _span(alarm), target="≤ 100 ms",
+                ok=all(a <= 100.0 for a in alarm), value=max(alarm) * 1e-3)
+        sec.row("estimated change time after the true change, ms",
+                _span([r.change_ms for r in seed_results]))
+        sec.row("k̂ within 5 N/m and staying, ms after the change", _span(within),
+                target="≤ 300 ms", ok=all(w <= 300.0 for w in within),
+                value=max(within) * 1e-3)
+        sec.row("k RMSE over the run, N/m", _span(ours, ".1f"),
+                peers={"EW-RLS, same library": _span(rls, ".1f"),
+                       "EW-RLS, true structure": _span(phys, ".1f")},
+                ratio=f"{max(o / b for o, b in zip(ours, phys, strict=True)):.2f} "
+                      "(worst seed, vs true structure)",
+                target="below EW-RLS", ok=all(o < b for o, b in zip(ours, rls, strict=True)),
+                value=max(ours))
+        tops = {r.top_alarm for r in seed_results} | {r.top_clear for r in seed_results}
+        sec.row("top term at the alarm and at the clearance", ", ".join(sorted(tops)),
+                target="x2':x1", ok=tops == {"x2':x1"})
+        sec.row("alarms before the change", str(sum(r.early for r in seed_results)),
+                target="0", ok=all(r.early == 0 for r in seed_results))
         print(f"\n== false alarms, stationary, {len(seeds)} seeds x {seconds:g} s, "
               f"detector {det}")
         print(f"{'system':<16} {'alarms@0.05':>11} {'per h':>7} {'alarms@0.1':>10} {'per h':>7}")
-        for name, system in SYSTEMS.items():
+        false = results.section(f"false alarms, stationary plants, {len(seeds)} seeds × "
+                                f"{seconds:g} s each, detector {det}")
+        for name, system in systems.items():
             started = time.perf_counter()
             a1, r1, _ = false_alarm_case(system, seeds, seconds, 0.05, args.chunk, config)
             a2, r2, _ = false_alarm_case(system, seeds, seconds, 0.1, args.chunk, config)
             print(f"{name:<16} {a1:>11} {r1:>7.2f} {a2:>10} {r2:>7.2f}"
                   f"   ({time.perf_counter() - started:.1f} s)", flush=True)
-    return 0
+            false.row(f"{name}: alarms at noise 0.05 / 0.1", f"{a1} / {a2}", target="0",
+                      ok=a1 == a2 == 0, value=float(a1 + a2))
+    results.elapsed_s = time.perf_counter() - begun
+    if args.json:
+        results.save(args.json)
+    return 2 if results.failed else 0
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python bench/engine.py            # full: the figures quoted in issue notes
     python bench/engine.py --quick    # a few seconds, for smoke runs
+    python bench/engine.py --tiny     # only checks that it runs; add --json PATH for the report
 
 Prints, for each case, wynda's and pywynda's time per step (median of `--repeats` timed runs,
 with the min-max spread) and their ratio, plus memory per plant in the bank. The targets
@@ -24,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# _results from here, after the root: bench/service.py must not shadow the service package.
+sys.path.append(str(Path(__file__).resolve().parent))
 
 import pywynda
+from _results import Results, add_output_args, command_line
 
 from service.engine import ObserverBank, WyNDAObserver
 
@@ -108,36 +112,59 @@ def bank_case(plants: int, repeats: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="few steps and repeats")
+    add_output_args(parser)
     parser.add_argument("--repeats", type=int, default=None)
     args = parser.parse_args(argv)
-    repeats = args.repeats or (3 if args.quick else 7)
-    steps = 300 if args.quick else 3000
-    plants = 1000 if args.quick else 10_000
+    started = time.perf_counter()
+    repeats = args.repeats or (1 if args.tiny else 3 if args.quick else 7)
+    steps = 30 if args.tiny else 300 if args.quick else 3000
+    plants = 100 if args.tiny else 1000 if args.quick else 10_000
 
+    results = Results(
+        "engine", "Engine: one observer and the bank against pywynda", command_line(),
+        how=f"same data and settings on both sides (safeguards at their defaults), the two "
+            f"interleaved; median of {repeats} timed runs [min-max]; single steps: {steps} "
+            f"steps per run (the (10, 100) case a third of that)")
     print(f"# wynda engine benchmark — python {platform.python_version()}, numpy "
           f"{np.__version__}, {platform.machine()}, repeats {repeats} (median [min-max])")
+    section = results.section("time per step, µs", ["pywynda"])
     targets = {(2, 6): 0.35, (3, 30): None, (10, 100): 0.4}
     print(f"{'case':<24}{'wynda':>22}{'pywynda':>22}{'ratio':>9}{'target':>9}")
     for (n, p), target in targets.items():
         r = single_step_case(n, p, steps if p < 100 else steps // 3, repeats)
         ratio = r["wynda"] / r["pywynda"]
-        print(f"{f'step ({n}, {p})':<24}"
-              f"{r['wynda'] * 1e6:>9.2f} µs [{r['wynda_min'] * 1e6:.1f}-{r['wynda_max'] * 1e6:.1f}]"
-              f"{r['pywynda'] * 1e6:>9.2f} µs [{r['pywynda_min'] * 1e6:.1f}-"
-              f"{r['pywynda_max'] * 1e6:.1f}]{ratio:>9.3f}"
+        ours = f"{r['wynda'] * 1e6:.2f} [{r['wynda_min'] * 1e6:.1f}-{r['wynda_max'] * 1e6:.1f}]"
+        theirs = (f"{r['pywynda'] * 1e6:.2f} [{r['pywynda_min'] * 1e6:.1f}-"
+                  f"{r['pywynda_max'] * 1e6:.1f}]")
+        section.row(f"step ({n}, {p})", ours, peers={"pywynda": theirs}, ratio=f"{ratio:.3f}",
+                    target=f"≤ {target}" if target else "",
+                    ok=None if target is None else ratio <= target, value=r["wynda"])
+        print(f"{f'step ({n}, {p})':<24}{ours:>22}{theirs:>22}{ratio:>9.3f}"
               f"{'≤ ' + str(target) if target else '':>9}"
               f"{'' if target is None else ('  ok' if ratio <= target else '  MISSED')}")
     r = bank_case(plants, repeats)
     ratio = r["wynda"] / r["pywynda"]
-    print(f"{f'{plants} plants (2, 6)':<24}"
-          f"{r['wynda'] * 1e3:>9.2f} ms [{r['wynda_min'] * 1e3:.1f}-{r['wynda_max'] * 1e3:.1f}]"
-          f"{r['pywynda'] * 1e3:>9.1f} ms [{r['pywynda_min'] * 1e3:.0f}-"
-          f"{r['pywynda_max'] * 1e3:.0f}]{ratio:>9.4f}{'≤ 0.02':>9}"
+    ours = f"{r['wynda'] * 1e3:.2f} ms [{r['wynda_min'] * 1e3:.1f}-{r['wynda_max'] * 1e3:.1f}]"
+    theirs = (f"{r['pywynda'] * 1e3:.1f} ms [{r['pywynda_min'] * 1e3:.0f}-"
+              f"{r['pywynda_max'] * 1e3:.0f}]")
+    bank = results.section(f"{plants:,} plants of (2, 6), one step each: the bank against a loop "
+                           f"over pywynda observers", ["pywynda"])
+    bank.row("time per fleet step", ours, peers={"pywynda": theirs},
+             ratio=f"{ratio:.4f} (1/{1 / ratio:.0f})", target="≤ 0.02", ok=ratio <= 0.02,
+             value=r["wynda"])
+    bank.row("bank memory per plant, stored", f"{r['bytes_per_plant']:.0f} B", target="≤ 3000 B",
+             ok=r["bytes_per_plant"] <= 3000, value=r["bytes_per_plant"])
+    bank.row("bank memory per plant, traced by tracemalloc",
+             f"{r['traced_bytes_per_plant']:.0f} B", target="≤ 3000 B",
+             ok=r["traced_bytes_per_plant"] <= 3000, value=r["traced_bytes_per_plant"])
+    print(f"{f'{plants} plants (2, 6)':<24}{ours:>22}{theirs:>22}{ratio:>9.4f}{'≤ 0.02':>9}"
           f"{'  ok' if ratio <= 0.02 else '  MISSED'}  (1/{1 / ratio:.0f})")
     print(f"bank memory per plant: {r['bytes_per_plant']:.0f} B stored, "
           f"{r['traced_bytes_per_plant']:.0f} B traced by tracemalloc (goal ≤ 3000 B)")
-    return 0
+    results.elapsed_s = time.perf_counter() - started
+    if args.json:
+        results.save(args.json)
+    return 2 if results.failed else 0
 
 
 if __name__ == "__main__":
