@@ -44,12 +44,27 @@ class Row:
     target: str = ""
     verdict: str = ""
     value: float | None = None
+    #: The target as a number in the units of `value`, and whether it is a maximum ("max":
+    #: value ≤ limit) or a minimum ("min"); lets the report say by how much a target is missed.
+    limit: float | None = None
+    sense: str = "max"
 
     def __post_init__(self) -> None:
         if self.verdict not in VERDICTS:
             raise ValueError(f"verdict must be one of {VERDICTS}, got {self.verdict!r}")
+        if self.sense not in ("max", "min"):
+            raise ValueError(f"sense must be 'max' or 'min', got {self.sense!r}")
         if self.value is not None and not math.isfinite(self.value):
             self.value = None  # JSON has no NaN; a missing figure is null
+
+    def missed_by(self) -> str:
+        """How far a FAIL row is from its target, when both are numbers ("" otherwise)."""
+        if self.verdict != "FAIL" or self.value is None or not self.limit:
+            return ""
+        factor = self.value / self.limit
+        if self.sense == "max":
+            return f"{factor:.2f}× the maximum"
+        return f"{factor:.0%} of the minimum"
 
 
 @dataclass
@@ -57,13 +72,16 @@ class Section:
     title: str
     peers: list[str] = field(default_factory=list)
     rows: list[Row] = field(default_factory=list)
+    #: The heading of the measured column (wynda's figure, or e.g. "msgpack" when the peers
+    #: are other ways of doing the same in wynda).
+    column: str = "wynda"
 
     def row(self, figure: str, wynda: str, *, peers: dict[str, str] | None = None,
             ratio: str = "", target: str = "", ok: bool | None = None,
-            value: float | None = None) -> Row:
+            value: float | None = None, limit: float | None = None, sense: str = "max") -> Row:
         """Append a row; `ok` None means the figure has no target."""
         verdict = "" if ok is None else ("pass" if ok else "FAIL")
-        r = Row(figure, wynda, dict(peers or {}), ratio, target, verdict, value)
+        r = Row(figure, wynda, dict(peers or {}), ratio, target, verdict, value, limit, sense)
         for name in r.peers:
             if name not in self.peers:
                 self.peers.append(name)
@@ -82,8 +100,9 @@ class Results:
     plots: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
-    def section(self, title: str, peers: list[str] | None = None) -> Section:
-        s = Section(title, list(peers or []))
+    def section(self, title: str, peers: list[str] | None = None,
+                column: str = "wynda") -> Section:
+        s = Section(title, list(peers or []), column=column)
         self.sections.append(s)
         return s
 
@@ -99,7 +118,8 @@ class Results:
     @classmethod
     def load(cls, path: Path) -> Results:
         raw: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-        sections = [Section(s["title"], list(s["peers"]), [Row(**r) for r in s["rows"]])
+        sections = [Section(s["title"], list(s["peers"]), [Row(**r) for r in s["rows"]],
+                            s.get("column", "wynda"))
                     for s in raw.pop("sections")]
         return cls(**raw, sections=sections)
 

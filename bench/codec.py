@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import gc
 import platform
+import re
 import statistics
 import sys
 import time
@@ -195,6 +196,11 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
     }
 
 
+def _compact(cell: str) -> str:
+    """A table cell without the terminal's alignment padding: "1.000 [0.900-1.100]"."""
+    return re.sub(r"([\[-])\s+", r"\1", " ".join(cell.split()))
+
+
 def _not_canonical(payload: bytes, layout: SampleLayout) -> None:
     """Stands in for `codec._canonical_batch` to time the general path."""
     return None
@@ -219,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     report = Results("codec", "Codec: decode and encode, msgpack and JSON", command_line(),
                      how=f"(2, 6) plant, Ψ sent by the device, batch K = {K}; median of "
                          f"{repeats} timed runs of many calls each [min-max], gc off")
-    table = report.section("µs per message or per sample (column unit), msgpack", ["JSON"])
+    table = report.section("µs per message or per sample (see each figure), median [min-max]",
+                           ["JSON"], column="msgpack")
     for (case, path), by_format in cases(K).items():
         per, unit = per_call(case, path)
         per = per or K
@@ -238,11 +245,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{case:19s} {path:25s} {cells[0]:>24s} {cells[1]:>24s}  {unit}")
         target = TARGETS.get((case, path))
         got = results.get((case, path, "msgpack"))
-        table.row(f"{case}, {path} ({unit})", " ".join(cells[0].split()),
-                  peers={"JSON": " ".join(cells[1].split())},
+        table.row(f"{case}, {path} ({unit})", _compact(cells[0]),
+                  peers={"JSON": _compact(cells[1])},
                   target="" if target is None else f"≤ {target} µs",
                   ok=None if target is None or got is None else got <= target,
-                  value=None if got is None else got * 1e-6)
+                  value=None if got is None else got * 1e-6,
+                  limit=None if target is None else target * 1e-6)
     print()
     before = results[("decode 100-batch", "general fast path", "msgpack")]
     after = results[("decode 100-batch", "decode_samples_fast", "msgpack")]

@@ -243,15 +243,16 @@ def main(argv: list[str] | None = None) -> int:
         ours = [r.k_rmse for r in seed_results]
         rls = [r.rls_rmse for r in seed_results]
         phys = [r.rls_phys_rmse for r in seed_results]
-        sec = results.section(f"drifting MSD (k 84 → 40 N/m at 2.5 s), noise 0.05, detector {det}",
+        sec = results.section(f"drifting MSD (k 84 → 40 N/m at 2.5 s), noise 0.05, "
+                              f"detector {det}",
                               ["EW-RLS, same library", "EW-RLS, true structure"])
         sec.row("alarm latency after the change, ms", _span(alarm), target="≤ 100 ms",
-                ok=all(a <= 100.0 for a in alarm), value=max(alarm) * 1e-3)
+                ok=all(a <= 100.0 for a in alarm), value=max(alarm) * 1e-3, limit=0.1)
         sec.row("estimated change time after the true change, ms",
                 _span([r.change_ms for r in seed_results]))
         sec.row("k̂ within 5 N/m and staying, ms after the change", _span(within),
                 target="≤ 300 ms", ok=all(w <= 300.0 for w in within),
-                value=max(within) * 1e-3)
+                value=max(within) * 1e-3, limit=0.3)
         sec.row("k RMSE over the run, N/m", _span(ours, ".1f"),
                 peers={"EW-RLS, same library": _span(rls, ".1f"),
                        "EW-RLS, true structure": _span(phys, ".1f")},

@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['pywynda_max'] * 1e6:.1f}]")
         section.row(f"step ({n}, {p})", ours, peers={"pywynda": theirs}, ratio=f"{ratio:.3f}",
                     target=f"≤ {target}" if target else "",
-                    ok=None if target is None else ratio <= target, value=r["wynda"])
+                    ok=None if target is None else ratio <= target, value=r["wynda"],
+                    limit=None if target is None else target * r["pywynda"])
         print(f"{f'step ({n}, {p})':<24}{ours:>22}{theirs:>22}{ratio:>9.3f}"
               f"{'≤ ' + str(target) if target else '':>9}"
               f"{'' if target is None else ('  ok' if ratio <= target else '  MISSED')}")
@@ -151,12 +152,13 @@ def main(argv: list[str] | None = None) -> int:
                            f"over pywynda observers", ["pywynda"])
     bank.row("time per fleet step", ours, peers={"pywynda": theirs},
              ratio=f"{ratio:.4f} (1/{1 / ratio:.0f})", target="≤ 0.02", ok=ratio <= 0.02,
-             value=r["wynda"])
+             value=r["wynda"], limit=0.02 * r["pywynda"])
     bank.row("bank memory per plant, stored", f"{r['bytes_per_plant']:.0f} B", target="≤ 3000 B",
-             ok=r["bytes_per_plant"] <= 3000, value=r["bytes_per_plant"])
+             ok=r["bytes_per_plant"] <= 3000, value=r["bytes_per_plant"], limit=3000.0)
     bank.row("bank memory per plant, traced by tracemalloc",
              f"{r['traced_bytes_per_plant']:.0f} B", target="≤ 3000 B",
-             ok=r["traced_bytes_per_plant"] <= 3000, value=r["traced_bytes_per_plant"])
+             ok=r["traced_bytes_per_plant"] <= 3000, value=r["traced_bytes_per_plant"],
+             limit=3000.0)
     print(f"{f'{plants} plants (2, 6)':<24}{ours:>22}{theirs:>22}{ratio:>9.4f}{'≤ 0.02':>9}"
           f"{'  ok' if ratio <= 0.02 else '  MISSED'}  (1/{1 / ratio:.0f})")
     print(f"bank memory per plant: {r['bytes_per_plant']:.0f} B stored, "

@@ -1,0 +1,115 @@
+"""`python -m bench`: the report generator, and a tiny run of every benchmark so none can rot.
+
+The tiny run is the real thing at toy sizes: every script runs as its own process (the service
+benchmarks start real services and devices on loopback, stopped by their PIDs), writes its
+JSON results and plots, and the report is rendered from them. It asserts that everything ran
+and is reported, not the figures (a tiny run's timings are meaningless; the benchmarks' own
+full runs are where targets are judged).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _results import Results  # noqa: E402
+from run_all import SCRIPTS, Outcome, render  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _results() -> Results:
+    r = Results("engine", "Engine", "python bench/engine.py", how="median of 3")
+    s = r.section("time per step", ["pywynda"])
+    s.row("step (2, 6)", "10 µs", peers={"pywynda": "80 µs"}, ratio="0.125", target="≤ 0.35",
+          ok=True, value=10e-6, limit=28e-6)
+    s.row("bank step", "4 ms", peers={"pywynda": "100 ms"}, ratio="0.04", target="≤ 0.02",
+          ok=False, value=4e-3, limit=2e-3)
+    s.row("rate", "500k/s", target="≥ 1M/s", ok=False, value=5e5, limit=1e6, sense="min")
+    s.row("plain", "3")
+    return r
+
+
+def test_results_round_trip_through_json(tmp_path: Path) -> None:
+    r = _results()
+    r.section("empty")
+    r.notes.append("a note")
+    r.save(tmp_path / "r.json")
+    json.loads((tmp_path / "r.json").read_text(encoding="utf-8"))  # plain JSON
+    assert Results.load(tmp_path / "r.json") == r
+
+
+def test_non_finite_values_become_null_and_bad_verdicts_are_refused() -> None:
+    r = Results("x", "x", "x")
+    row = r.section("s").row("f", "nan", value=float("nan"))
+    assert row.value is None
+    with pytest.raises(ValueError, match="verdict"):
+        type(row)("f", "1", verdict="ok")
+
+
+def test_report_says_which_targets_are_missed_and_by_how_much() -> None:
+    outcome = Outcome("engine", 2, 3.0, _results(), [])
+    text = render([outcome], "quick", "python -m bench --quick", 3.0)
+    assert "1 of 3 targeted figures meet their target; **2 do not**" in text
+    assert "2.00× the maximum" in text  # 4 ms against at most 2 ms
+    assert "50% of the minimum" in text  # 500k/s against at least 1M/s
+    assert "| step (2, 6) | 10 µs | 80 µs | 0.125 | ≤ 0.35 | met |" in text
+    assert "Quick mode" in text
+    assert "## Machine and versions" in text
+
+
+def test_report_names_a_script_that_did_not_complete() -> None:
+    broken = Outcome("service", None, 90.0, None, ["Traceback (most recent call last):",
+                                                    "BenchError: the service did not start"])
+    text = render([Outcome("engine", 0, 1.0, _results(), []), broken], "full",
+                  "python -m bench", 91.0)
+    assert "**service did not complete** (killed at its time bound" in text
+    assert "BenchError: the service did not start" in text
+
+
+def test_tiny_mode_needs_an_explicit_output_directory() -> None:
+    proc = subprocess.run([sys.executable, "-m", "bench", "--tiny"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "--tiny needs --out" in proc.stderr
+
+
+def test_tiny_run_of_every_benchmark_writes_the_report(tmp_path: Path) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "bench", "--tiny", "--out", str(tmp_path)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        pytest.fail(f"python -m bench --tiny did not finish in 600 s:\n{out[-3000:]}")
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}"
+                     for p in sorted((tmp_path / "bench-logs").glob("*.log")))
+    # 0: every target met; 2: some missed (normal at toy sizes); 1: a script failed to run.
+    assert proc.returncode in (0, 2), f"{out}\n{logs}"
+    report = (tmp_path / "BENCHMARKS.md").read_text(encoding="utf-8")
+    assert "did not complete" not in report
+    for name in SCRIPTS:
+        results = Results.load(tmp_path / "bench-logs" / f"{name}.json")
+        assert results.bench == name
+        assert f"## {results.title}" in report
+        rows = [r for s in results.sections for r in s.rows]
+        assert rows, f"{name} reported no figures"
+        assert any(r.value is not None for r in rows), f"{name} has no numeric figure"
+        for plot in results.plots:
+            assert f"](img/{plot})" in report
+            assert (tmp_path / "img" / plot).read_bytes()[:8] == PNG_MAGIC
+    expected = {"compare", "scaling"}  # the scripts whose point is a picture
+    plotted = {name for name in SCRIPTS
+               if Results.load(tmp_path / "bench-logs" / f"{name}.json").plots}
+    assert expected <= plotted
