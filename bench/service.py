@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/service.py            # full: 10,000 plants, a few minutes
     .venv/bin/python bench/service.py --quick    # smoke run: 2,000 plants, smaller N, < 60 s
+    .venv/bin/python bench/service.py --tiny     # seconds: 100 plants; only checks that it runs
 
 Every party is its own process (``subprocess.Popen``): the service is ``python -m wynda serve``
 (a Zenoh router; default settings apart from ``--listen`` and ``--data-dir``), and the raw
@@ -63,7 +64,16 @@ information, and the service's log is scanned for warnings and errors.
 Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 20,000 single samples, 3 / 1 runs
 with session.put devices and one run of N/2 with declared publishers; batches: 1,000 plants x
 20 / 4 batches x 100 samples, 2 / 1 runs (declared: 2 batches per plant, one run); latency
-phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs.
+phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs. ``--tiny``
+(100 plants, N = 500, 20 plants x 1 batch, 0.5 s latency phases, 1 run each; ~15 s) only proves
+that every process starts, measures and stops: its figures are far from the targets' scenario
+and its verdicts mean nothing (the exit status still follows them).
+
+``--json PATH`` also writes the table as a `_results.Results` (bench "service"): one section per
+``[title]`` row; the raw baseline is the peer ("raw Zenoh") of the service's single-sample row
+and of the model-get row, with their ratio; ``value`` is the row's number in SI units (samples/s,
+s, bytes, counts) and ``limit`` its target in those units. ``--plots`` is accepted (for
+``python -m bench``) but this script draws no plot.
 
 Reading the output: one line per run as it happens, then the table with pass/FAIL against the
 targets. INCOMPLETE means that not all samples were applied within the run's time bound; its
@@ -77,22 +87,18 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import shutil
-import signal
 import statistics
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final, Protocol
+from typing import Any, Final
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import _results
 import numpy as np
-import zenoh
 from _service_common import (
     DT,
     ENCODING,
@@ -103,161 +109,31 @@ from _service_common import (
     plant_id,
     sample_key,
 )
-from _service_procs import BenchError, Child, ServiceProcess, endpoint
+from _service_procs import (
+    BenchError,
+    Child,
+    Ingest,
+    Latency,
+    Report,
+    ServiceProcess,
+    describe_latency,
+    endpoint,
+    ingest,
+    latency_run,
+    log_findings,
+    raw_baseline,
+    register,
+    run_reported,
+    spread,
+    stagger,
+)
+from _service_procs import fmt_k as _k
 
-from schemas import codec, keys
-from schemas.messages import ModelSnapshot, PlantSpec
+from schemas import keys
 
 TARGETS: Final = {"ratio": 0.5, "batch": 1_000_000.0, "p99_ms": 10.0, "get_ratio": 2.0,
                   "bytes_per_plant": 3000.0}
 K_BATCH: Final = 100
-
-
-# --- measurements ---------------------------------------------------------------------------
-
-
-@dataclass
-class Ingest:
-    """One timed ingest run against the service."""
-
-    n: int
-    rate: float
-    method: str  # "slope" or "end-to-end"
-    e2e: float
-    pub_rate: float
-    complete: bool
-    dropped: int
-    rejected: int
-    duplicates: int
-    gaps: int
-    max_depth: int
-    drain_s: float
-    params: int
-
-
-def register(svc: ServiceProcess, lo: int, hi: int, window: int = 32,
-             timeout: float = 20.0) -> tuple[float, int, list[str]]:
-    """Register plants [lo, hi) with `window` gets in flight: (seconds, failures, examples)."""
-    assert svc.session is not None
-    session = svc.session
-    spec = codec.encode(PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT))
-    pending: list[tuple[int, Any]] = []
-    failures: list[str] = []
-
-    def collect() -> None:
-        index, replies = pending.pop(0)
-        got = list(replies)
-        ok = [r.ok for r in got if r.ok is not None]
-        if len(ok) != 1:
-            errors = [r.err.payload.to_bytes()[:200] for r in got if r.err is not None]
-            failures.append(f"{plant_id(index)}: {len(ok)} ok replies, errors {errors}")
-        elif index == lo:  # the reply is the plant's ModelSnapshot
-            codec.decode(ok[0].payload.to_bytes(), ENCODING, ModelSnapshot)
-
-    started = time.monotonic()
-    for i in range(lo, hi):
-        pending.append((i, session.get(keys.plant_key(plant_id(i), "register"), payload=spec,
-                                       encoding=ENCODING, timeout=timeout)))
-        if len(pending) >= window:
-            collect()
-    while pending:
-        collect()
-    return time.monotonic() - started, len(failures), failures[:3]
-
-
-def _steady_rate(t: np.ndarray, a: np.ndarray, n: int) -> float | None:
-    """Slope through the first poll of each new counter value in [0.1 n, 0.9 n]."""
-    new = np.ones(a.shape[0], dtype=bool)
-    new[1:] = a[1:] != a[:-1]
-    pick = new & (a >= 0.1 * n) & (a <= 0.9 * n)
-    if pick.sum() < 4:
-        return None
-    return float(np.polyfit(t[pick], a[pick], 1)[0])
-
-
-def ingest(svc: ServiceProcess, pub: Child, job: dict[str, Any], samples: int,
-           timeout: float, poll_s: float, slope: bool = True) -> Ingest:
-    """Run one publisher job and follow samples_applied until all `samples` are applied (or
-    `timeout`, or 5 s without progress after the last put)."""
-    pub.send(**job)
-    pub.wait("prepared", 300.0)
-    before = svc.stats()
-    target = before.samples_applied + samples
-    pub.send(cmd="go")
-    polls: list[tuple[float, int]] = []
-    done: dict[str, Any] | None = None
-    max_depth = 0
-    started = time.monotonic()
-    deadline = started + timeout
-    last_change, last_applied = started, before.samples_applied
-    tick = started
-    while True:
-        st = svc.stats()
-        now = time.monotonic()
-        polls.append((now, st.samples_applied - before.samples_applied))
-        max_depth = max(max_depth, st.queue_depth)
-        if done is None:
-            done = pub.poll("done")
-        if st.samples_applied >= target or now > deadline:
-            break
-        if st.samples_applied != last_applied:
-            last_change, last_applied = now, st.samples_applied
-        elif done is not None and st.queue_depth == 0 and now - last_change > 5.0:
-            break  # everything is sent, the queue is empty and nothing moves: lost samples
-        tick = max(tick + poll_s, time.monotonic() - poll_s)
-        time.sleep(max(0.0, tick - time.monotonic()))
-    if done is None:
-        done = pub.wait("done", max(10.0, deadline - time.monotonic()))
-    after = svc.stats()
-    t = np.array([p[0] for p in polls])
-    a = np.array([p[1] for p in polls], dtype=np.float64)
-    complete = after.samples_applied >= target
-    first_sent = float(done["first"])
-    if complete:
-        t_all = float(t[a >= samples][0]) if (a >= samples).any() else time.monotonic()
-        e2e = samples / (t_all - first_sent)
-    else:  # what was applied by the deadline
-        t_all = float("nan")
-        e2e = float(a[-1]) / (float(t[-1]) - first_sent)
-    steady = _steady_rate(t, a, samples) if slope else None
-    return Ingest(
-        n=samples, rate=steady if steady is not None else e2e,
-        method="slope" if steady is not None else "end-to-end", e2e=e2e,
-        pub_rate=float(done["rate"]), complete=complete,
-        dropped=after.queue_dropped - before.queue_dropped,
-        rejected=after.samples_rejected - before.samples_rejected,
-        duplicates=after.duplicates - before.duplicates, gaps=after.gaps - before.gaps,
-        max_depth=max_depth, drain_s=t_all - float(done["last"]),
-        params=after.params_published - before.params_published,
-    )
-
-
-def raw_baseline(pub: Child, sub: Child, n: int, seq: np.ndarray) -> dict[str, Any]:
-    """One raw pub->sub run of n messages, per_plant each (seq as in the service runs)."""
-    P = seq.shape[0]
-    sub.send(cmd="expect", n=n, timeout=120.0)
-    sub.wait("armed", 10.0)
-    pub.send(cmd="single", lo=0, seq=seq.tolist(), per_plant=n // P)
-    pub.wait("prepared", 120.0)
-    pub.send(cmd="go")
-    done = pub.wait("done", 150.0)
-    result = sub.wait("result", 150.0)
-    return {"rate": float(result["rate"]), "count": int(result["count"]),
-            "pub_rate": float(done["rate"])}
-
-
-@dataclass
-class Latency:
-    asked: float
-    sent_rate: float
-    seconds: float
-    backlog: int
-    summary: dict[str, Any]
-    published: int
-    dropped: int
-    rejected: int
-    gaps: int
-    settled: bool
 
 
 @dataclass
@@ -287,75 +163,41 @@ class Mode:
 # --- report ---------------------------------------------------------------------------------
 
 
-@dataclass
-class Report:
-    rows: list[tuple[str, str, str, str]] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-
-    def row(self, metric: str, measured: str, target: str = "", ok: bool | None = None) -> None:
-        verdict = "" if ok is None else ("pass" if ok else "FAIL")
-        self.rows.append((metric, measured, target, verdict))
-
-    def section(self, title: str) -> None:
-        self.rows.append((f"[{title}]", "", "", ""))
-
-    def print(self) -> None:
-        if not self.rows:
-            print("no results")
-            return
-        header = ("metric", "measured", "target", "")
-        widths = [max(len(r[i]) for r in [header, *self.rows]) for i in range(4)]
-        print()
-        print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)).rstrip())
-        print("  ".join("-" * w for w in widths))
-        for r in self.rows:
-            print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
-        for note in self.notes:
-            print(f"note: {note}")
-
-
-def _k(x: float) -> str:
-    return "n/a" if x != x else f"{x:,.0f}"
-
-
-def _spread(values: Sequence[float], unit: str = "/s") -> str:
-    if len(values) == 1:
-        return f"{_k(values[0])}{unit}"
-    return f"{_k(statistics.median(values))}{unit} ({_k(min(values))}-{_k(max(values))})"
-
-
 def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
+    """The table rows of one device mode. In the JSON results the raw baseline is the peer
+    of the service's single-sample row (one row with both figures and the ratio), not a row
+    of its own."""
     methods = sorted({s.method for s in mode.singles})
     report.section(mode.name + (" — the target scenario" if spec else " — diagnostic"))
-    report.row("raw pub->sub, single msgs", _spread(mode.raw))
-    report.row(f"service applied, single ({'/'.join(methods)})",
-               _spread([s.rate for s in mode.singles])
-               + ("" if all(s.complete for s in mode.singles) else " INCOMPLETE"))
+    raw = spread(mode.raw)
+    report.row("raw pub->sub, single msgs", raw, json=False)
+    single_figure = f"service applied, single ({'/'.join(methods)})"
+    single = (spread([s.rate for s in mode.singles])
+              + ("" if all(s.complete for s in mode.singles) else " INCOMPLETE"))
+    report.row(single_figure, single, json=False)
     ratio = mode.single_rate / mode.raw_rate
     report.row("  ratio service/raw", f"{ratio:.2f}", f">= {TARGETS['ratio']}",
-               ratio >= TARGETS["ratio"])
+               ratio >= TARGETS["ratio"], figure=single_figure, wynda=single,
+               peers={"raw Zenoh": raw}, ratio=f"{ratio:.2f}", value=mode.single_rate,
+               limit=TARGETS["ratio"] * mode.raw_rate, sense="min")
     dropped = sum(s.dropped for s in mode.singles)
     rejected = sum(s.rejected for s in mode.singles)
     report.row("  queue_dropped / samples_rejected", f"{dropped} / {rejected}", "0 / 0",
-               dropped == 0 and rejected == 0)
+               dropped == 0 and rejected == 0, value=dropped + rejected)
     report.row("service applied, batches of 100 (end-to-end)",
-               _spread([b.rate for b in mode.batches], " samples/s")
+               spread([b.rate for b in mode.batches], " samples/s")
                + ("" if all(b.complete for b in mode.batches) else " INCOMPLETE"),
-               f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"])
+               f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"],
+               value=mode.batch_rate, limit=TARGETS["batch"], sense="min")
     lat = mode.latency
     if lat is not None and "p99" in lat.summary:
         s = lat.summary
         report.row(f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s",
                    f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, max {s['max']:.1f} ms",
-                   f"p99 <= {TARGETS['p99_ms']:g} ms", s["p99"] <= TARGETS["p99_ms"])
+                   f"p99 <= {TARGETS['p99_ms']:g} ms", s["p99"] <= TARGETS["p99_ms"],
+                   value=s["p99"] * 1e-3, limit=TARGETS["p99_ms"] * 1e-3)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
-
-
-def log_findings(path: Path) -> list[str]:
-    """Warning/error lines and tracebacks of the service log, shortened."""
-    return [line[:220] for line in path.read_text(errors="replace").splitlines()
-            if any(w in line for w in (" WARNING ", " ERROR ", " CRITICAL ", "Traceback"))]
 
 
 # --- the run --------------------------------------------------------------------------------
@@ -405,7 +247,7 @@ class Bench:
         sub.stop()
         mode.raw = [r["rate"] for r in runs]
         lost = [self.n_single - r["count"] for r in runs]
-        print(f"raw pub->sub, {mode.name}: {_spread(mode.raw)}, publisher "
+        print(f"raw pub->sub, {mode.name}: {spread(mode.raw)}, publisher "
               f"{_k(statistics.median(r['pub_rate'] for r in runs))}/s, "
               f"{ready['size']} B payloads, lost {lost}; publisher setup "
               f"{ready['declare_s']:.1f} s", flush=True)
@@ -443,60 +285,12 @@ class Bench:
             svc.settle(self.args.run_timeout)
 
     def latency(self, svc: ServiceProcess, pub: Child, params: Child, mode: Mode) -> None:
-        P = self.P
-        rate = 0.5 * mode.single_rate
-        total = max(1_000, int(rate * self.args.latency_s))
-        seconds = total / rate
-        # Stagger the publish schedules: every plant has had the same number of samples, so
-        # all would reach their 10th sample in the same round, and a fleet whose devices
-        # started at different times does not look like that. Plant i gets i % 10 more
-        # samples (untimed), which spreads the ParamUpdates evenly over the phase.
-        every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
-        stagger = ingest(svc, pub, {"cmd": "single", "lo": 0, "seq": self.next_seq.tolist(),
-                                    "per_plant": 0, "stagger": every},
-                         sum(i % every for i in range(P)), self.args.run_timeout, 0.1)
-        self.next_seq += np.arange(P) % every
-        if not (stagger.complete and svc.settle(self.args.run_timeout)):
+        if not stagger(svc, pub, self.next_seq, self.args.run_timeout):
             print("  the stagger samples did not settle", flush=True)
-        params.send(cmd="clear")
-        params.wait("cleared", 10.0)
-        seq = self.next_seq.copy()
-        pub.send(cmd="paced", lo=0, seq=seq.tolist(), rate=rate, total=total,
-                 limit_s=2 * seconds + 10)
-        pub.wait("prepared", 30.0)
-        before = svc.stats()
-        since = time.time()
-        pub.send(cmd="go")
-        paced = pub.wait("done", 2 * seconds + 40)
-        sent = int(paced["n"])
-        self.next_seq += sent // P
-        self.next_seq[: sent % P] += 1
-        svc.wait_applied(before.samples_applied + sent, self.args.run_timeout)
-        settled = svc.settle(self.args.run_timeout)
-        time.sleep(0.5)  # the last ParamUpdates in flight
-        after = svc.stats()
-        params.send(cmd="report", since=since)
-        summary = params.wait("report", 120.0)
-        mode.latency = lat = Latency(
-            asked=rate, sent_rate=float(paced["rate"]),
-            seconds=float(paced["last"]) - float(paced["first"]),
-            backlog=int(paced["max_backlog"]), summary=summary,
-            published=after.params_published - before.params_published,
-            dropped=after.queue_dropped - before.queue_dropped,
-            rejected=after.samples_rejected - before.samples_rejected,
-            gaps=after.gaps - before.gaps, settled=settled)
-        s = lat.summary
-        figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
-                   f"p99.9 {s['p99.9']:.2f} ms, max {s['max']:.1f} ms; ") if "p99" in s else ""
-        print(f"latency, {mode.name}: {figures}paced {_k(lat.sent_rate)}/s for "
-              f"{lat.seconds:.1f} s (asked {_k(rate)}/s, max publisher backlog {lat.backlog}), "
-              f"{s['used']:,} ParamUpdates of this phase received (+{s['earlier']} older) of "
-              f"{lat.published:,} published; dropped "
-              f"{lat.dropped}, rejected {lat.rejected}, gaps {lat.gaps}"
-              f"{'' if settled else ', the service did not settle'}", flush=True)
-        if "worst_by_half_s" in s:
-            print(f"  worst latency per 0.5 s of the phase, ms: {s['worst_by_half_s']}",
-                  flush=True)
+        mode.latency = lat = latency_run(svc, pub, params, self.next_seq,
+                                         0.5 * mode.single_rate, self.args.latency_s,
+                                         self.args.run_timeout)
+        print(describe_latency(mode.name, lat), flush=True)
 
     def model_gets(self, svc: ServiceProcess) -> tuple[float, float, dict[str, Any]]:
         assert svc.session is not None
@@ -533,7 +327,8 @@ class Bench:
 
     def measure(self, report: Report) -> None:
         args, P = self.args, self.P
-        print(f"wynda service benchmark{' (quick)' if args.quick else ''}: {P:,} plants of "
+        mode = _results.mode_name(args)
+        print(f"wynda service benchmark{'' if mode == 'full' else f' ({mode})'}: {P:,} plants of "
               f"({N_STATES}, {N_PARAMS}), N = {self.n_single:,} single samples x "
               f"{args.repeats}, batches {args.batch_plants:,} plants x {args.batches} x "
               f"{K_BATCH}; Python {platform.python_version()}, {os.cpu_count()} CPUs; "
@@ -624,98 +419,73 @@ class Bench:
         report.section("no device connected")
         ratio = p50_s / p50_r
         report.row("model get p50, service/raw", f"{ratio:.2f} ({p50_s:.0f} / {p50_r:.0f} µs)",
-                   f"<= {TARGETS['get_ratio']:g}x", ratio <= TARGETS["get_ratio"])
+                   f"<= {TARGETS['get_ratio']:g}x", ratio <= TARGETS["get_ratio"],
+                   figure="model get p50", wynda=f"{p50_s:.0f} µs",
+                   peers={"raw Zenoh": f"{p50_r:.0f} µs"}, ratio=f"{ratio:.2f}",
+                   value=p50_s * 1e-6, limit=TARGETS["get_ratio"] * p50_r * 1e-6)
         report.row("memory per plant (RSS - RSS at 0 plants)", f"{_k(per_plant)} B",
                    f"<= {_k(TARGETS['bytes_per_plant'])} B",
-                   per_plant <= TARGETS["bytes_per_plant"])
+                   per_plant <= TARGETS["bytes_per_plant"], value=per_plant,
+                   limit=TARGETS["bytes_per_plant"])
         report.row("  without the one-time kernel load", f"{_k(per_plant_warm)} B",
                    f"<= {_k(TARGETS['bytes_per_plant'])} B",
-                   per_plant_warm <= TARGETS["bytes_per_plant"])
-        report.row("registration", f"{_k(reg_rate)} plants/s")
+                   per_plant_warm <= TARGETS["bytes_per_plant"], value=per_plant_warm,
+                   limit=TARGETS["bytes_per_plant"],
+                   figure="memory per plant without the one-time kernel load")
+        report.row("registration", f"{_k(reg_rate)} plants/s", value=reg_rate)
         report.section("whole run")
         total_bad = final.queue_dropped + final.samples_rejected + final.gaps \
             + final.duplicates
         report.row("dropped / rejected / gaps / duplicates",
                    f"{final.queue_dropped} / {final.samples_rejected} / {final.gaps} / "
-                   f"{final.duplicates}", "0", total_bad == 0)
-        report.row("service log warnings/errors", str(len(findings)), "0", not findings)
+                   f"{final.duplicates}", "0", total_bad == 0, value=total_bad)
+        report.row("service log warnings/errors", str(len(findings)), "0", not findings,
+                   value=len(findings))
         report.notes.append(
             f"{final.samples_applied:,} samples applied, {final.params_published:,} "
             f"ParamUpdates published; the service stopped {svc.stop_s:.1f} s after SIGINT "
             f"(final checkpoint of {P:,} plants)")
         report.notes.extend(f"service log: {line}" for line in findings[:10])
+        report.how = (
+            f"Every party is its own process on 127.0.0.1: the service (python -m wynda "
+            f"serve), raw Zenoh router/subscriber, devices, ParamUpdate subscriber and getter; "
+            f"{P:,} plants of ({N_STATES}, {N_PARAMS}). Single-sample rates are the median "
+            f"(min-max) of {args.repeats} run(s) of {self.n_single:,} samples (the steady slope "
+            f"of samples_applied, end-to-end when too few polls: the row says which), batches "
+            f"of {max(1, args.repeats - 1)} run(s) (end-to-end), "
+            f"declared publishers 1 run each; latency is one paced phase of "
+            f"{args.latency_s:g} s at half the single rate; model get p50 of "
+            f"{args.blocks} x 50 alternating gets per side.")
+        if mode == "tiny":
+            report.notes.append("--tiny: sizes far below the targets' scenario; it only "
+                                "checks that the benchmark runs, its verdicts mean nothing")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="2,000 plants and smaller N: a smoke run under a minute")
+    _results.add_output_args(parser)
     parser.add_argument("--keep", action="store_true", help="keep the temporary directory")
-    parser.add_argument("--plants", type=int, help="default 10,000 (quick: 2,000)")
+    parser.add_argument("--plants", type=int, help="default 10,000 (quick: 2,000; tiny: 100)")
     args = parser.parse_args()
-    quick = args.quick
-    args.plants = args.plants or (2_000 if quick else 10_000)
+    quick, tiny = args.quick, args.tiny
+    args.plants = args.plants or (100 if tiny else 2_000 if quick else 10_000)
     if args.plants < 2:
         parser.error("--plants must be >= 2")
-    args.n = 20_000 if quick else 200_000
+    args.n = 500 if tiny else 20_000 if quick else 200_000
     args.n_declared = args.n // 2  # every plant's 10th sample is due: 1 ParamUpdate per plant
-    args.repeats = 1 if quick else 3
-    args.batch_plants = min(1_000, args.plants)
-    args.batches = 4 if quick else 20
-    args.batches_declared = 2
-    args.latency_s = 3.0 if quick else 10.0
-    args.warmup = 20 if quick else 50
-    args.blocks = 2 if quick else 6
-    args.run_timeout = 60.0 if quick else 180.0
-    args.rss_window_s = 2.0 if quick else 12.0
+    args.repeats = 1 if quick or tiny else 3
+    args.batch_plants = min(20 if tiny else 1_000, args.plants)
+    args.batches = 1 if tiny else 4 if quick else 20
+    args.batches_declared = 1 if tiny else 2
+    args.latency_s = 0.5 if tiny else 3.0 if quick else 10.0
+    args.warmup = 5 if tiny else 20 if quick else 50
+    args.blocks = 2 if quick or tiny else 6
+    args.run_timeout = 20.0 if tiny else 60.0 if quick else 180.0
+    args.rss_window_s = 0.5 if tiny else 2.0 if quick else 12.0
 
     return run_reported("benchmark", "wynda-bench-service-", args.keep,
-                        lambda work: Bench(args, work))
-
-
-class Measurement(Protocol):
-    """What `run_reported` runs: measures into a Report, stops its processes, shows logs."""
-
-    def measure(self, report: Report) -> None: ...
-
-    def stop_all(self) -> None: ...
-
-    def log_tails(self) -> list[str]: ...
-
-
-def run_reported(label: str, prefix: str, keep: bool,
-                 make: Callable[[Path], Measurement]) -> int:
-    """Run a measurement in a temporary work directory and print its report; the exit code:
-    0 all targets met, 1 it failed to run (every process stopped by its PID either way; the
-    directory kept), 2 a target was missed. SIGTERM stops it like Ctrl-C."""
-
-    def on_term(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    signal.signal(signal.SIGTERM, on_term)
-    report = Report()
-    work = Path(tempfile.mkdtemp(prefix=prefix))
-    started = time.monotonic()
-    status = 0
-    runner = make(work)
-    try:
-        runner.measure(report)
-    except (BenchError, zenoh.ZError, KeyboardInterrupt) as exc:
-        print(f"{label} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-        for tail in runner.log_tails():
-            print(f"service log tail: {tail}", file=sys.stderr)
-        status = 1
-    finally:
-        runner.stop_all()
-        if keep or status:
-            print(f"kept {work}", file=sys.stderr)
-        else:
-            shutil.rmtree(work, ignore_errors=True)
-    report.print()
-    print(f"total {time.monotonic() - started:.0f} s")
-    if status == 0 and any(r[3] == "FAIL" for r in report.rows):
-        status = 2
-    return status
+                        lambda work: Bench(args, work), bench="service",
+                        title="The running service against raw Zenoh", json_path=args.json)
 
 
 if __name__ == "__main__":

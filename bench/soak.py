@@ -2,6 +2,8 @@
 
     .venv/bin/python bench/soak.py            # full: 1,000 and 10,000 plants, 60 s each, ~3 min
     .venv/bin/python bench/soak.py --quick    # smoke run: 200 and 2,000 plants, 10 s each
+    .venv/bin/python bench/soak.py --tiny     # seconds: 50 and 100 plants, 2 s each; it only
+                                              # checks that the soak runs (verdicts mean nothing)
 
 Phase 1: P1 plants x 100 Hz of single Samples (P1 x 100 messages/s). Phase 2: P2 other plants
 x 100 Hz in SampleBatches of 10 samples (P2 x 10 messages/s, P2 x 100 samples/s). Plants are
@@ -32,66 +34,50 @@ and samples_applied stands still. Per phase:
   sample of the overload show as gaps only with its next sample, i.e. in the recovery run:
   once every plant has sent again, the gaps of both runs add up to the dropped samples.
 
-Warm-up: 15 s of the 60 s phases (quick: 3 s of 10 s). Exit status: 0 every criterion met, 2 some
-missed, 1 the benchmark itself failed.
+Warm-up: 15 s of the 60 s phases (quick: 3 s of 10 s; tiny: 0.5 s of 2 s, RSS every 0.5 s).
+Exit status: 0 every criterion met, 2 some missed, 1 the benchmark itself failed.
+
+``--json PATH`` also writes the table as a `_results.Results` (bench "soak"; one section per
+phase, ``value`` the row's number: samples/s, the RSS growth as a fraction, counts);
+``--plots DIR`` saves ``bench-soak-timeline.png``, the applied rate and queue depth of every run
+over its time.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import platform
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Final
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import _service_procs
+import _results
 import numpy as np
 from _service_common import N_PARAMS, N_STATES
-from _service_procs import BenchError, Child, ServiceProcess, endpoint
+from _service_procs import (
+    BenchError,
+    Child,
+    Report,
+    ServiceProcess,
+    endpoint,
+    log_findings,
+    register,
+    run_reported,
+)
+from _service_procs import fmt_k as _k
 
 from schemas.messages import ServiceStats
-
-
-def _load_service_bench() -> Any:
-    """``bench/service.py`` as a module (the name ``service`` is the wynda service package)."""
-    path = Path(__file__).resolve().parent / "service.py"
-    spec = importlib.util.spec_from_file_location("_bench_service", path)
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-_bench = _load_service_bench()
-Report, register, log_findings, _k = (_bench.Report, _bench.register, _bench.log_findings,
-                                      _bench._k)
 
 DEVICES: Final = Path(__file__).resolve().parent / "_soak_devices.py"
 HZ: Final = 100.0
 STATS_S: Final = 0.5
-RSS_S: Final = 2.0
 RSS_GROWTH: Final = 0.05
-
-
-class DeviceChild(Child):
-    """A `Child` running ``_soak_devices.py`` instead of ``_service_roles.py``."""
-
-    def __init__(self, name: str, args: list[str], logs: Path) -> None:
-        roles = _service_procs.ROLES  # Child starts the module's ROLES script
-        _service_procs.ROLES = DEVICES
-        try:
-            super().__init__(name, args, logs)
-        finally:
-            _service_procs.ROLES = roles
 
 
 @dataclass
@@ -175,12 +161,12 @@ class Soak:
         assert self.svc is not None
         n = max(1, min(self.args.devices, plants))
         bounds = [lo + plants * k // n for k in range(n + 1)]
-        devs = []
+        devs: list[tuple[Child, int]] = []
         for k in range(n):
             count = bounds[k + 1] - bounds[k]
-            child = DeviceChild(f"{tag}-dev{k}", ["--connect", self.svc.endpoint, "--lo",
-                                                  str(bounds[k]), "--plants", str(count),
-                                                  "--K", str(K)], self.logs)
+            child = Child(f"{tag}-dev{k}", ["--connect", self.svc.endpoint, "--lo",
+                                            str(bounds[k]), "--plants", str(count), "--K",
+                                            str(K)], self.logs, script=DEVICES)
             self.children.append(child)
             devs.append((child, count))
         for child, _ in devs:
@@ -204,7 +190,7 @@ class Soak:
             child.send(cmd="go")
         t0 = time.monotonic()
         run.rss.append((0.0, svc.rss()))
-        next_rss = RSS_S
+        next_rss = self.args.rss_s
         tick = t0
         while True:  # bounded: run.seconds + 0.5 s, one poll per 0.5 s
             now = time.monotonic() - t0
@@ -212,7 +198,7 @@ class Soak:
                 break
             if now >= next_rss - 0.01:
                 run.rss.append((now, svc.rss()))
-                next_rss += RSS_S
+                next_rss += self.args.rss_s
             st = svc.stats()
             run.polls.append((time.monotonic() - t0, st))
             tick += STATS_S
@@ -257,9 +243,10 @@ class Soak:
     def log_tails(self) -> list[str]:
         return [] if self.svc is None else [self.svc.log_tail()]
 
-    def measure(self, report: Any) -> None:
+    def measure(self, report: Report) -> None:
         args = self.args
-        print(f"wynda soak{' (quick)' if args.quick else ''}: phase 1 {args.p1:,} plants x "
+        mode = _results.mode_name(args)
+        print(f"wynda soak{'' if mode == 'full' else f' ({mode})'}: phase 1 {args.p1:,} plants x "
               f"{HZ:g} Hz single Samples, phase 2 {args.p2:,} plants x {HZ:g} Hz in batches of "
               f"{args.k2}, {args.seconds:g} s each (warm-up {args.warmup:g} s); ({N_STATES}, "
               f"{N_PARAMS}) plants with device Ψ; {args.devices} device process(es) per phase; "
@@ -275,7 +262,8 @@ class Soak:
         for run, recovery in (p1, p2):
             phase_rows(report, run, recovery)
         report.section("whole run")
-        report.row("service log warnings/errors", str(len(findings)), "0", not findings)
+        report.row("service log warnings/errors", str(len(findings)), "0", not findings,
+                   value=len(findings))
         report.notes.append(
             f"{final.samples_applied:,} samples applied, {final.queue_dropped:,} messages "
             f"dropped, {final.gaps:,} gaps, {final.params_published:,} ParamUpdates published; "
@@ -283,6 +271,18 @@ class Soak:
         report.notes.append("queue depth is polled every 0.5 s (a sampled maximum); the "
                             "queue's bound itself is enforced on every arrival")
         report.notes.extend(f"service log: {line}" for line in findings[:10])
+        report.how = (
+            f"One service process (python -m wynda serve) and {args.devices} device "
+            f"process(es) per phase (session.put, BLOCK) on 127.0.0.1; each phase is one paced "
+            f"run of {args.seconds:g} s (no repeats). Sustained = least-squares slope of "
+            f"samples_applied (ServiceStats polled every {STATS_S:g} s) after a "
+            f"{args.warmup:g} s warm-up; RSS (VmRSS) read every {args.rss_s:g} s.")
+        if mode == "tiny":
+            report.notes.append("--tiny: seconds-long phases of few plants; it only checks "
+                                "that the soak runs, its verdicts mean nothing")
+        if args.plots is not None:
+            report.plots.append(plot_timeline(args.plots, [r for pair in (p1, p2)
+                                                           for r in pair if r is not None]))
 
 
 def _mib(x: int) -> str:
@@ -315,44 +315,46 @@ def print_run(run: Run) -> None:
           flush=True)
 
 
-def phase_rows(report: Any, run: Run, recovery: Run | None) -> None:
+def phase_rows(report: Report, run: Run, recovery: Run | None) -> None:
     assert run.after is not None
     report.section(f"{run.name}: {run.plants:,} plants x {HZ:g} Hz, "
                    f"{'single Samples' if run.K == 1 else f'batches of {run.K}'}, "
                    f"{run.seconds:g} s")
     sustained = run.sustained()
-    report.row("asked / offered by the devices", f"{_k(run.asked)} / {_k(run.offered)} samples/s")
+    report.row("asked / offered by the devices", f"{_k(run.asked)} / {_k(run.offered)} samples/s",
+               value=run.offered)
     kept_up = run.delta("queue_dropped") == 0
     report.row("sustained (applied, slope after warm-up)", f"{_k(sustained)} samples/s = "
                f"{sustained / run.asked:.0%} of asked"
-               + (" (kept up: capacity >= offered)" if kept_up else " (overloaded)"))
+               + (" (kept up: capacity >= offered)" if kept_up else " (overloaded)"),
+               value=sustained)
     (tw, rw), (te, re) = run.rss_at_warmup(), run.rss_at_end()
     growth = (re - rw) / rw
     report.row(f"RSS growth warm-up end ({tw:.0f} s) -> end ({te:.0f} s)",
                f"{growth:+.1%} ({_mib(rw)} -> {_mib(re)} MiB, max "
                f"{_mib(max(r for _, r in run.rss))})", f"< {RSS_GROWTH:.0%}",
-               growth < RSS_GROWTH)
+               growth < RSS_GROWTH, value=growth, limit=RSS_GROWTH)
     cap = run.after.queue_capacity
     report.row("queue depth max (polled)", f"{run.max_depth:,} / {cap:,}", "<= queue_size",
-               run.max_depth <= cap)
+               run.max_depth <= cap, value=run.max_depth, limit=cap)
     dropped, rejected = run.delta("queue_dropped"), run.delta("samples_rejected")
     gaps, dup, applied = run.delta("gaps"), run.delta("duplicates"), run.delta("samples_applied")
     report.row("queue_dropped msgs / samples_rejected / gaps",
                f"{dropped:,} / {rejected:,} / {gaps:,}",
                "0 / 0 / 0" if dropped == 0 else "counted", None if dropped else
-               rejected == 0 and gaps == 0)
+               rejected == 0 and gaps == 0, value=dropped)
     if dropped == 0:
         report.row("  kept up: applied = sent", f"{applied:,} = {run.sent_samples:,}"
                    + ("" if run.drained else " (not drained)"), "equal",
-                   applied == run.sent_samples and dup == 0)
+                   applied == run.sent_samples and dup == 0, value=applied)
         return
     counted = applied + rejected + dup + dropped * run.K
     report.row("  overloaded: sent = applied + rej + dup + dropped x K",
                f"{run.sent_samples:,} = {applied:,} + {rejected} + {dup} + "
                f"{dropped:,} x {run.K}" + ("" if run.drained else " (not drained)"),
-               "equal", counted == run.sent_samples and run.drained)
+               "equal", counted == run.sent_samples and run.drained, value=counted)
     report.row("  gaps <= dropped samples, rejected = 0", f"{gaps:,} <= {dropped * run.K:,}",
-               "yes", gaps <= dropped * run.K and rejected == 0)
+               "yes", gaps <= dropped * run.K and rejected == 0, value=gaps)
     if recovery is None:
         report.row("  recovery at half the sustained rate", "not run", "0 drops", False)
         return
@@ -365,36 +367,74 @@ def phase_rows(report: Any, run: Run, recovery: Run | None) -> None:
     late_ok = gaps + r_gaps == dropped * run.K if everyone else gaps + r_gaps <= dropped * run.K
     report.row(f"  recovery at {_k(recovery.asked)} samples/s, {recovery.seconds:g} s: "
                "drops, applied", f"{r_drop}, {r_applied:,} of {recovery.sent_samples:,}",
-               "0, all", r_drop == 0 and r_applied == recovery.sent_samples)
+               "0, all", r_drop == 0 and r_applied == recovery.sent_samples, value=r_drop)
     report.row("  gaps of overload + recovery = dropped samples",
                f"{gaps:,} + {r_gaps:,} = {gaps + r_gaps:,} vs {dropped * run.K:,}",
-               "equal" if everyone else "<=", late_ok)
+               "equal" if everyone else "<=", late_ok, value=gaps + r_gaps)
+
+
+def plot_timeline(directory: Path, runs: list[Run]) -> str:
+    """Applied samples/s (between polls) and the polled queue depth of every run over its
+    time, one panel per run: ``bench-soak-timeline.png`` in `directory`; returns its name."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    name = "bench-soak-timeline.png"
+    fig = Figure(figsize=(7.0, 2.4 * max(1, len(runs))), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = None
+    for k, run in enumerate(runs):
+        ax = fig.add_subplot(len(runs), 1, k + 1)
+        t = np.array([p[0] for p in run.polls])
+        applied = np.array([p[1].samples_applied for p in run.polls], dtype=np.float64)
+        if t.size > 1:
+            rate = np.diff(applied) / np.maximum(np.diff(t), 1e-9)
+            ax.step(t[1:], rate, where="pre", label="applied samples/s")
+        ax.axhline(run.asked, color="grey", linestyle="--", linewidth=0.8, label="asked")
+        ax.set_title(f"{run.name}: {run.plants:,} plants, K = {run.K}", fontsize=9)
+        ax.set_ylabel("samples/s")
+        ax.axvline(run.warmup, color="grey", linestyle=":", linewidth=0.8)
+        depth = ax.twinx()
+        depth.plot(t, [p[1].queue_depth for p in run.polls], color="tab:red", linewidth=0.8,
+                   label="queue depth")
+        depth.set_ylabel("queue depth (msgs)", color="tab:red")
+        ax.legend(loc="lower right", fontsize=7)
+    if ax is not None:
+        ax.set_xlabel("s since the run's start")
+    directory.mkdir(parents=True, exist_ok=True)
+    fig.savefig(directory / name, dpi=110)
+    return name
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="200 and 2,000 plants, 10 s phases: a smoke run under a minute")
+    _results.add_output_args(parser)
     parser.add_argument("--keep", action="store_true", help="keep the temporary directory")
     parser.add_argument("--devices", type=int, default=1,
                         help="device processes per phase (default 1; the machine's cores are "
                         "shared with the service)")
-    parser.add_argument("--seconds", type=float, help="phase length (default 60; quick 10)")
+    parser.add_argument("--seconds", type=float,
+                        help="phase length (default 60; quick 10; tiny 2)")
     args = parser.parse_args()
-    quick = args.quick
-    args.p1 = 200 if quick else 1_000
-    args.p2 = 2_000 if quick else 10_000
+    quick, tiny = args.quick, args.tiny
+    args.p1 = 50 if tiny else 200 if quick else 1_000
+    args.p2 = 100 if tiny else 2_000 if quick else 10_000
     args.k2 = 10
-    args.seconds = args.seconds or (10.0 if quick else 60.0)
-    args.warmup = args.seconds / 4 if quick else min(15.0, args.seconds / 4)
-    args.warmup = max(args.warmup, min(3.0, args.seconds / 2))
-    args.recovery_s = 5.0 if quick else 10.0
-    args.drain_timeout = 30.0 if quick else 60.0
+    args.seconds = args.seconds or (2.0 if tiny else 10.0 if quick else 60.0)
+    if tiny:
+        args.warmup = args.seconds / 4
+    else:
+        args.warmup = args.seconds / 4 if quick else min(15.0, args.seconds / 4)
+        args.warmup = max(args.warmup, min(3.0, args.seconds / 2))
+    args.rss_s = 0.5 if tiny else 2.0  # the tiny phases would see one reading only
+    args.recovery_s = 1.0 if tiny else 5.0 if quick else 10.0
+    args.drain_timeout = 10.0 if tiny else 30.0 if quick else 60.0
     if args.devices < 1 or args.seconds <= 0:
         parser.error("--devices must be >= 1 and --seconds > 0")
 
-    return int(_bench.run_reported("soak", "wynda-bench-soak-", args.keep,
-                                   lambda work: Soak(args, work)))
+    return run_reported("soak", "wynda-bench-soak-", args.keep, lambda work: Soak(args, work),
+                        bench="soak", title="A fleet at 100 Hz per plant (soak)",
+                        json_path=args.json)
 
 
 if __name__ == "__main__":

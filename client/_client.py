@@ -198,19 +198,23 @@ class WyndaClient:
         selector = key + ("?replace=true" if replace else "")
         snapshot = self._one(selector, ModelSnapshot, f"register {plant_id}",
                              codec.encode(spec, self.format))
-        self._remember(plant_id, snapshot)
+        # Keep the caller's spec when the service echoes it: a fleet registered with one
+        # spec object then shares it, instead of holding a decoded copy (~4 kB) per plant.
+        self._remember(plant_id, snapshot, spec if snapshot.spec == spec else None)
         log.debug("registered %s (epoch %d)", plant_id, snapshot.epoch)
         return snapshot
 
-    def _remember(self, plant_id: str, snapshot: ModelSnapshot) -> _Plant:
+    def _remember(self, plant_id: str, snapshot: ModelSnapshot,
+                  spec: PlantSpec | None = None) -> _Plant:
         next_seq = 0 if snapshot.last_seq is None else snapshot.last_seq + 1
+        spec = snapshot.spec if spec is None else spec
         with self._lock:
             self._check_open()
             plant = self._plants.get(plant_id)
             if plant is None:
-                plant = self._plants[plant_id] = _Plant(snapshot.spec, next_seq)
+                plant = self._plants[plant_id] = _Plant(spec, next_seq)
             else:
-                plant.spec = snapshot.spec
+                plant.spec = spec
                 plant.next_seq = max(plant.next_seq, next_seq)
         return plant
 

@@ -402,6 +402,9 @@ class WyndaService:
                 log.exception("store write failed: the next checkpoint saves every plant")
                 self._full_checkpoint = True
             finally:
+                # Drop the job before blocking on the next: a checkpoint holds a copy of every
+                # bank, which would otherwise stay alive for a whole snapshot interval.
+                job = None
                 self._writer_busy = False
 
     # --- queries ----------------------------------------------------------------------------
