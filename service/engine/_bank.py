@@ -15,6 +15,7 @@ other rows still step. A fleet service must not let one broken device stall its 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -78,6 +79,10 @@ class ObserverBank:
         capacity = check_count(capacity, "capacity")
         self._layout: Layout = layout(n, p)
         self._offsets = self._layout.offsets()
+        # (name, start, stop, shape) of each output column block, computed once: building them
+        # per call was most of a small bank's step time (~13 np.prod calls).
+        self._output_blocks = tuple((name, start, start + math.prod(shape), shape)
+                                    for name, start, shape in self._layout.output_fields())
         self._scratch = _kernel.scratch_rows(n, p)
         self._states = np.zeros((capacity, self._layout.state_size))
         self._configs = np.zeros((capacity, self._layout.config_size))
@@ -185,6 +190,7 @@ class ObserverBank:
         copy at leisure)."""
         twin = ObserverBank.__new__(ObserverBank)
         twin._layout, twin._offsets = self._layout, self._offsets
+        twin._output_blocks = self._output_blocks
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
         twin._states, twin._configs = self._states.copy(), self._configs.copy()
         twin._occupied, twin._free = self._occupied.copy(), list(self._free)
@@ -269,10 +275,8 @@ class ObserverBank:
             )
             errors.setdefault(int(slots[row]), row_errors[row])
         m = slots.shape[0]
-        views = {
-            name: outs[:, start : start + int(np.prod(shape))].reshape((m, *shape))
-            for name, start, shape in self._layout.output_fields()
-        }
+        views = {name: outs[:, start:stop].reshape((m, *shape))
+                 for name, start, stop, shape in self._output_blocks}
         return BankStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
                               **views)
 
