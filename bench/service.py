@@ -10,7 +10,9 @@ baselines, the devices (publisher), the ParamUpdate subscriber and the getter ar
 ``bench/_service_roles.py``. All traffic is on 127.0.0.1, ports are picked by binding port 0,
 data dirs are temporary, every process is stopped by its PID at the end (also on errors), and
 every wait is bounded. This process only orchestrates: it registers the plants, polls the
-service's stats queryable and collects the children's reports.
+service's stats queryable and collects the children's reports. The measuring code it shares
+with ``bench/soak.py`` and ``bench/scaling.py`` (registration, the timed ingest, the raw run, the
+latency phase, the report table and its JSON form) is in ``_service_procs.py``.
 
 Device modes. The target scenario has the devices use *declared* publishers (one per plant
 key, BLOCK). With zenoh 1.10, while clients hold thousands of declared publishers, the router
