@@ -1126,15 +1126,12 @@ class Fleet:
         waiting = group.awaiting_x0[slots]
         if not waiting.any():
             return
-        seen: set[int] = set()
-        for row in np.flatnonzero(waiting).tolist():
-            slot = int(slots[row])
-            if slot in seen:
-                continue
-            seen.add(slot)
-            plant = group.plants[slot]
-            group.bank.set(slot, observer_from_spec(plant.spec, Y[row]))
-            group.awaiting_x0[slot] = False
+        rows = np.flatnonzero(waiting)
+        rows = rows[np.isfinite(Y[rows]).all(axis=1)]  # a bad row is refused by the step
+        # The first row of each plant (rows are in round order).
+        first_slots, first = np.unique(slots[rows], return_index=True)
+        group.bank.start_from(first_slots, Y[rows[first]])
+        group.awaiting_x0[first_slots] = False
 
     def _schedule(self, group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
                   ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing) -> None:

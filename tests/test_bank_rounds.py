@@ -334,3 +334,45 @@ def test_snapshot_of_a_slot_equals_the_observers_snapshot() -> None:
                                       original.step(y, psi).theta_hat)
     with pytest.raises(InvalidArgumentError):
         bank.snapshot(10_000)
+
+
+# --------------------------------------------------------------------------- start_from
+
+
+def test_start_from_equals_adding_observers_built_with_that_x0() -> None:
+    rng = np.random.default_rng(7)
+    X0 = rng.normal(size=(3, N))
+    zero = WyNDAObserver(N, P, 0.995, 0.999, 0.1 * np.eye(N), 1000.0 * np.eye(P), np.eye(N),
+                         np.eye(N), np.zeros(N), np.zeros(P))
+    ours, oracle = ObserverBank(N, P), ObserverBank(N, P)
+    slots = [ours.add(zero) for _ in range(3)]
+    for i in range(3):
+        oracle.add(WyNDAObserver(N, P, 0.995, 0.999, 0.1 * np.eye(N), 1000.0 * np.eye(P),
+                                 np.eye(N), np.eye(N), X0[i], np.zeros(P)))
+    ours.start_from(np.array(slots), X0)
+    Y, Psi = rng.normal(size=(3, N)), rng.normal(size=(3, N, P))
+    for bank in (ours, oracle):
+        bank.step(slots, Y, Psi)
+    for slot in slots:
+        a, b = ours.get(slot).snapshot(), oracle.get(slot).snapshot()
+        assert a.keys() == b.keys()
+        for name in a:
+            assert np.asarray(a[name]).tobytes() == np.asarray(b[name]).tobytes(), name
+
+
+@pytest.mark.parametrize(("slots", "X0", "field"), [
+    ([0, 9], np.zeros((2, N)), "slots[1]"),
+    ([0, 1], np.zeros((3, N)), "X0"),
+    ([0, 1], np.array([[0.0, np.nan], [0.0, 0.0]]), "X0"),
+])
+def test_start_from_refuses_bad_input_and_changes_nothing(slots: list[int], X0: np.ndarray,
+                                                          field: str) -> None:
+    bank, _, _ = twin_banks(2)
+    before = [bank.get(s).snapshot() for s in (0, 1)]
+    with pytest.raises(InvalidArgumentError) as info:
+        bank.start_from(slots, X0)
+    assert info.value.argument == field
+    after = [bank.get(s).snapshot() for s in (0, 1)]
+    for a, b in zip(before, after, strict=True):
+        for name in a:
+            assert np.asarray(a[name]).tobytes() == np.asarray(b[name]).tobytes()

@@ -184,6 +184,29 @@ class ObserverBank:
         self._states[slot] = observer._state
         self._configs[slot] = observer._cfg
 
+    def start_from(self, slots: Sequence[int] | np.ndarray, X0: np.ndarray) -> None:
+        """Give plants that have not been stepped yet the start state ``x̂(0) = X0[i]`` in
+        place of the x0 they were added with: bit-identical to adding observers built with
+        x0 = X0[i] (x0 only seeds x̂; Px, Pθ, Γ and θ̂ do not depend on it), at the cost of a
+        row write instead of building and checking a WyNDAObserver per plant (~0.4 ms). The
+        caller guarantees the plants have not been stepped; the bank cannot tell.
+
+        Raises:
+            InvalidArgumentError: a bad slot, X0 not (len(slots), n), or not finite.
+        """
+        slot_array = np.asarray(slots)
+        if slot_array.ndim != 1:
+            raise InvalidArgumentError("slots", "a 1-D sequence of slots",
+                                       f"shape {slot_array.shape}")
+        for i, slot in enumerate(slot_array.tolist()):
+            self._check_slot(slot, f"slots[{i}]")
+        n = self.n_states
+        X = as_array(X0, "X0", (slot_array.shape[0], n))
+        if not np.isfinite(X).all():
+            raise InvalidArgumentError("X0", "finite numbers", "NaN or inf")
+        start = self._layout.s_x_prior
+        self._states[slot_array.astype(np.int64), start : start + n] = X
+
     def copy(self) -> ObserverBank:
         """An independent bank in exactly this state (for a consistent checkpoint: copying the
         arrays is a memcpy, so the caller can hold its lock for microseconds and serialise the
