@@ -1,22 +1,31 @@
 """wynda's Zenoh key space: builders and a parser, so that no other module spells a key by hand.
 
 Every key starts with ``wynda/@v1``. The version is a *verbatim* chunk (it begins with ``@``), so
-a Zenoh wildcard such as ``wynda/*/plant/**`` never matches it and a future ``@v2`` service can
+a Zenoh wildcard such as ``wynda/*/sample/**`` never matches it and a future ``@v2`` service can
 share a router without ever seeing v1 traffic.
 
 ======================================  =====================  ==========================
 key                                     who                    primitive
 ======================================  =====================  ==========================
-``wynda/@v1/plant/<id>/sample``         device → service       put: Sample or SampleBatch
-``wynda/@v1/plant/<id>/register``       client → service       get with a PlantSpec
-``wynda/@v1/plant/<id>/params``         service → anyone       put: ParamUpdate
-``wynda/@v1/plant/<id>/alert``          service → anyone       put: DriftAlert
-``wynda/@v1/plant/<id>/error``          service → device       put: ErrorReport
-``wynda/@v1/plant/<id>/model``          anyone → service       get: ModelSnapshot
-``wynda/@v1/plant/<id>/control/<verb>`` operator → service     get: ControlReply
+``wynda/@v1/sample/<id>``               device → service       put: Sample or SampleBatch
+``wynda/@v1/register/<id>``             client → service       get with a PlantSpec
+``wynda/@v1/params/<id>``               service → anyone       put: ParamUpdate
+``wynda/@v1/alert/<id>``                service → anyone       put: DriftAlert
+``wynda/@v1/error/<id>``                service → device       put: ErrorReport
+``wynda/@v1/model/<id>``                anyone → service       get: ModelSnapshot
+``wynda/@v1/control/<verb>/<id>``       operator → service     get: ControlReply
 ``wynda/@v1/service/<zid>/stats``       anyone → service       get: ServiceStats
 ``wynda/@v1/live/service/<zid>``        service                liveliness token
 ======================================  =====================  ==========================
+
+Topic first, plant id last — for Zenoh's sake. A router keeps a node for every key a session
+declares (each device's AdvancedPublisher declares its sample key, a cache queryable and a
+token), and routing a put or get on a key that nobody declared walks the siblings of each level
+it descends through. With the plant id first (``plant/<id>/params``) the ten thousand device
+keys were siblings of every ParamUpdate's key, and each ParamUpdate cost the router ≈ 2.2 ms
+(zenoh 1.10, 5,000 declared device publishers); with the topic first the device keys sit under
+``sample/`` alone and a ParamUpdate costs ≈ 30 µs. Declaring the service's keys instead would
+cost ≈ 2 kB and, with devices connected, ≈ 7 ms per plant to declare.
 
 A plant id is exactly one key chunk of 1–128 characters from ``[A-Za-z0-9_.-]``: no ``/``,
 no Zenoh wildcard or verbatim characters (``*``, ``$``, ``@``, ``?``, ``#``), nothing that
@@ -40,6 +49,7 @@ __all__ = [
     "ParsedKey",
     "PlantTopic",
     "control_key",
+    "control_wildcard",
     "liveliness_key",
     "parse_key",
     "plant_key",
@@ -57,7 +67,7 @@ _PLANT_ID_EXPECTED: Final = "a plant id of 1-128 characters from [A-Za-z0-9_.-]"
 
 
 class PlantTopic(StrEnum):
-    """The last chunk of a per-plant key."""
+    """The chunk before the plant id in a per-plant key."""
 
     SAMPLE = "sample"
     REGISTER = "register"
@@ -68,6 +78,7 @@ class PlantTopic(StrEnum):
 
 
 CONTROL_VERBS: Final = ("reset", "unregister")
+_TOPICS: Final = frozenset(t.value for t in PlantTopic)
 
 
 class KeyKind(StrEnum):
@@ -112,19 +123,24 @@ def _as_topic(topic: PlantTopic | str) -> PlantTopic:
 
 
 def plant_key(plant_id: str, topic: PlantTopic | str) -> str:
-    """``wynda/@v1/plant/<id>/<topic>``."""
-    return f"{PREFIX}/plant/{validate_plant_id(plant_id)}/{_as_topic(topic).value}"
+    """``wynda/@v1/<topic>/<id>``."""
+    return f"{PREFIX}/{_as_topic(topic).value}/{validate_plant_id(plant_id)}"
 
 
 def control_key(plant_id: str, verb: str) -> str:
-    """``wynda/@v1/plant/<id>/control/<verb>``."""
+    """``wynda/@v1/control/<verb>/<id>``."""
     if verb not in CONTROL_VERBS:
         raise InvalidArgumentError("verb", f"one of {list(CONTROL_VERBS)}", repr(verb))
-    return f"{PREFIX}/plant/{validate_plant_id(plant_id)}/control/{verb}"
+    return f"{PREFIX}/control/{verb}/{validate_plant_id(plant_id)}"
+
+
+def control_wildcard() -> str:
+    """Every control key: ``wynda/@v1/control/*/*`` (what the service answers)."""
+    return f"{PREFIX}/control/*/*"
 
 
 def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
-    """A key expression over plants: ``wynda/@v1/plant/<pattern>/<topic>``.
+    """A key expression over plants: ``wynda/@v1/<topic>/<pattern>``.
 
     `pattern` is ``*`` (every plant), a plant id, or one chunk mixing id characters with ``*``
     (``motor-*``, written ``motor-$*`` in the key expression, Zenoh's spelling of a wildcard
@@ -138,7 +154,7 @@ def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
     if pattern != "*":
         # Zenoh spells a wildcard inside a chunk `$*` (a bare `*` must be the whole chunk).
         pattern = pattern.replace("*", "$*")
-    return f"{PREFIX}/plant/{pattern}/{_as_topic(topic).value}"
+    return f"{PREFIX}/{_as_topic(topic).value}/{pattern}"
 
 
 def stats_key(zid: str) -> str:
@@ -162,12 +178,12 @@ def parse_key(key: str) -> ParsedKey:
         raise InvalidArgumentError("key", f"a key under {PREFIX}/", repr(key)[:120])
     chunks = key[len(PREFIX) + 1 :].split("/")
     try:
-        if chunks[0] == "plant" and len(chunks) == 3:
-            return ParsedKey(KeyKind.PLANT, validate_plant_id(chunks[1]), PlantTopic(chunks[2]))
-        if chunks[0] == "plant" and len(chunks) == 4 and chunks[2] == "control":
-            if chunks[3] not in CONTROL_VERBS:
-                raise ValueError(chunks[3])
-            return ParsedKey(KeyKind.CONTROL, validate_plant_id(chunks[1]), verb=chunks[3])
+        if len(chunks) == 2 and chunks[0] in _TOPICS:
+            return ParsedKey(KeyKind.PLANT, validate_plant_id(chunks[1]), PlantTopic(chunks[0]))
+        if chunks[0] == "control" and len(chunks) == 3:
+            if chunks[1] not in CONTROL_VERBS:
+                raise ValueError(chunks[1])
+            return ParsedKey(KeyKind.CONTROL, validate_plant_id(chunks[2]), verb=chunks[1])
         if chunks[0] == "service" and len(chunks) == 3 and chunks[2] == "stats":
             return ParsedKey(KeyKind.STATS, zid=_validate_zid(chunks[1]))
         if chunks[:2] == ["live", "service"] and len(chunks) == 3:
@@ -175,6 +191,6 @@ def parse_key(key: str) -> ParsedKey:
     except (ValueError, InvalidArgumentError):
         pass
     raise InvalidArgumentError(
-        "key", "a wynda key (see schemas.keys: plant/<id>/<topic>, plant/<id>/control/<verb>, "
+        "key", "a wynda key (see schemas.keys: <topic>/<id>, control/<verb>/<id>, "
         "service/<zid>/stats, live/service/<zid>)", repr(key)[:120]
     )

@@ -1,6 +1,6 @@
 """The Zenoh shell around the fleet: `WyndaService` and `serve`.
 
-    devices ─put …/plant/<id>/sample─▶ subscriber callback ─append─▶ ingest queue (bounded)
+    devices ─put …/sample/<id>─▶ subscriber callback ─append─▶ ingest queue (bounded)
                                                                        │
                   worker thread ◀─────────── drains micro-batches ─────┘
                      │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
@@ -65,8 +65,10 @@ __all__ = ["WyndaService", "serve"]
 
 log = logging.getLogger("wynda.service")
 
-_PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
-_SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
+# The keys' fixed heads, for slicing the plant id off a concrete key without parsing it.
+_SAMPLE_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.SAMPLE.value}/"
+_PARAMS_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.PARAMS.value}/"
+_ALERT_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.ALERT.value}/"
 _STOP: Final = object()
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
@@ -93,9 +95,9 @@ def _reply_format(query: zenoh.Query) -> Format:
     return _payload_format(query) if query.payload is not None else "msgpack"
 
 
-def _plant_of(key: str, topic_suffix: str) -> str:
-    """The plant id of a concrete ``wynda/@v1/plant/<id>/…`` key."""
-    return key[len(_PLANT_PREFIX) : len(key) - len(topic_suffix)]
+def _plant_of(key: str, topic: PlantTopic) -> str:
+    """The plant id of a concrete ``wynda/@v1/<topic>/<id>`` key."""
+    return key[len(keys.PREFIX) + len(topic.value) + 2 :]
 
 
 class _Counters:
@@ -195,7 +197,7 @@ class WyndaService:
                                           self._on_register),
                 session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL),
                                           self._on_model),
-                session.declare_queryable(f"{keys.PREFIX}/plant/*/control/*",
+                session.declare_queryable(keys.control_wildcard(),
                                           self._on_control),
                 session.declare_queryable(keys.stats_key(self._zid), self._on_stats),
             ]
@@ -280,11 +282,10 @@ class WyndaService:
         popleft = self._queue.popleft
         messages: list[tuple[str, bytes, str]] = []
         append = messages.append
-        prefix, suffix = len(_PLANT_PREFIX), len(_SAMPLE_SUFFIX)
+        head = len(_SAMPLE_HEAD)
         for _ in range(min(limit, len(self._queue))):
             sample = popleft()
-            key = str(sample.key_expr)
-            append((key[prefix : len(key) - suffix], sample.payload.to_bytes(),
+            append((str(sample.key_expr)[head:], sample.payload.to_bytes(),
                     str(sample.encoding)))
         return messages
 
@@ -351,12 +352,12 @@ class WyndaService:
         out = result.out
         drop = zenoh.CongestionControl.DROP
         for plant_id, fmt, payload in out.params:
-            session.put(f"{_PLANT_PREFIX}{plant_id}/params", payload, encoding=_ENCODINGS[fmt],
+            session.put(_PARAMS_HEAD + plant_id, payload, encoding=_ENCODINGS[fmt],
                         congestion_control=drop)
         for plant_id, fmt, report in out.errors:
             self._put_error(plant_id, report, fmt)
         for plant_id, fmt, payload in out.alerts:  # rare and important: never dropped
-            session.put(f"{_PLANT_PREFIX}{plant_id}/alert", payload, encoding=_ENCODINGS[fmt],
+            session.put(_ALERT_HEAD + plant_id, payload, encoding=_ENCODINGS[fmt],
                         congestion_control=zenoh.CongestionControl.BLOCK)
             log.info("drift alert for %s", plant_id)
         self.counters.params += len(out.params)
@@ -431,7 +432,7 @@ class WyndaService:
 
     def _register(self, query: zenoh.Query, fmt: Format) -> None:
         key = str(query.key_expr)
-        plant_id = _plant_of(key, "/" + PlantTopic.REGISTER.value)
+        plant_id = _plant_of(key, PlantTopic.REGISTER)
         try:
             keys.validate_plant_id(plant_id)
         except InvalidArgumentError as exc:
@@ -479,7 +480,7 @@ class WyndaService:
 
     def _model(self, query: zenoh.Query, fmt: Format) -> None:
         key = str(query.key_expr)
-        plant_id = _plant_of(key, "/" + PlantTopic.MODEL.value)
+        plant_id = _plant_of(key, PlantTopic.MODEL)
         if keys.PLANT_ID_PATTERN.fullmatch(plant_id) is not None:
             with self._lock:
                 try:

@@ -200,7 +200,7 @@ class Hostile:
             return keys.plant_key(ghost, "sample"), self._sample(i), MSGPACK_ENCODING
         if kind == "not_an_id":  # key chunks no plant id can be (too long)
             chunk = "z" * (5000 + i)
-            return f"{keys.PREFIX}/plant/{chunk}/sample", self._sample(i), MSGPACK_ENCODING
+            return f"{keys.PREFIX}/sample/{chunk}", self._sample(i), MSGPACK_ENCODING
         raise AssertionError(kind)  # pragma: no cover
 
 

@@ -336,9 +336,9 @@ def test_decoder_limits_table_gives_the_codecs_values() -> None:
 def test_key_table_has_every_key() -> None:
     section = TEXT[TEXT.index("\n## Key space\n"): TEXT.index("\n## Encodings\n")]
     for topic in PlantTopic:
-        assert f"`wynda/@v1/plant/<id>/{topic.value}`" in section, topic
+        assert f"`wynda/@v1/{topic.value}/<id>`" in section, topic
     for verb in CONTROL_VERBS:
-        assert f"`wynda/@v1/plant/<id>/control/{verb}`" in section, verb
+        assert f"`wynda/@v1/control/{verb}/<id>`" in section, verb
     assert "`wynda/@v1/service/<zid>/stats`" in section
     assert "`wynda/@v1/live/service/<zid>`" in section
     assert keys.PREFIX == "wynda/@v1"
