@@ -1,6 +1,6 @@
 """The Zenoh shell around the fleet: `WyndaService` and `serve`.
 
-    devices ─put …/plant/<id>/sample─▶ subscriber callback ─append─▶ ingest queue (bounded)
+    devices ─put …/plant/<id>/sample─▶ advanced subscriber ─append─▶ ingest queue (bounded)
                                                                        │
                   worker thread ◀─────────── drains micro-batches ─────┘
                      │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
@@ -16,6 +16,15 @@ Threads and why:
   consistent state between two micro-batches; the worker releases the lock between batches.
 * The writer serialises checkpoints and writes SQLite off the hot path; the lock is held only
   while the banks are copied (a memcpy).
+
+Samples arrive through a Zenoh *advanced* subscriber: on start it fetches what the devices'
+advanced publishers still cache (history, also for publishers that appear later), and it
+recovers samples it missed by following the publishers' heartbeats, holding a publisher's later
+samples back until the missing ones are recovered or declared lost. So each device publisher's
+samples reach the queue in order; a replay of what was applied before a restart is dropped by
+the seq watermark (duplicates), and what could not be recovered shows up as a seq jump (a gap).
+Zenoh's Miss notifications (cache exceeded) are only queued by their callback; the worker logs
+and counts them (per plant, in messages).
 
 Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
 message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next applied
@@ -40,6 +49,7 @@ from typing import Any, Final
 
 import numpy as np
 import zenoh
+import zenoh.ext as zenoh_ext
 
 from schemas import codec, keys
 from schemas.codec import Format
@@ -104,6 +114,7 @@ class _Counters:
     def __init__(self) -> None:
         self.received = self.applied = self.rejected = self.duplicates = self.gaps = 0
         self.params = self.alerts = self.errors = 0
+        self.missed = 0  # messages Zenoh declared unrecoverable (Miss notifications)
 
     def add(self, result: IngestResult) -> None:
         self.received += result.received
@@ -135,6 +146,13 @@ class WyndaService:
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[Any] = collections.deque()
+        # Miss notifications of the advanced subscriber: (source id, messages), appended by
+        # Zenoh's thread, handled by the worker. While some are unattributed the worker notes
+        # which publisher (source id) each sample comes from, to name the plant.
+        self._misses: collections.deque[tuple[str, int]] = collections.deque()
+        self._unattributed: dict[str, int] = {}
+        self._sources: dict[str, str] = {}  # source id -> plant id (filled only when needed)
+        self.missed_by_plant: dict[str, int] = {}
         self._capacity = s.queue_size
         self._dropped = 0
         self._idle = False
@@ -188,9 +206,10 @@ class WyndaService:
         try:
             self._zid = str(session.info.zid())
             self._started = time.monotonic()
+            subscriber = _advanced_subscriber(session, s, self._on_sample)
             self._declared = [
-                session.declare_subscriber(keys.plant_wildcard(PlantTopic.SAMPLE),
-                                           self._on_sample),
+                subscriber,
+                subscriber.sample_miss_listener(self._on_miss),
                 session.declare_queryable(keys.plant_wildcard(PlantTopic.REGISTER),
                                           self._on_register),
                 session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL),
@@ -238,7 +257,7 @@ class WyndaService:
         if self._session is None:
             return
         session, self._session = self._session, None
-        for entity in self._declared[:1]:  # the subscriber first: nothing new comes in
+        for entity in self._declared[1::-1]:  # the subscriber first: nothing new comes in
             entity.undeclare()
         self._stopping.set()
         self._wake.set()
@@ -252,7 +271,7 @@ class WyndaService:
         if not self._writes.empty():  # the writer died: save here rather than lose state
             assert self._store is not None
             self._store.save(final.records())
-        for entity in self._declared[1:]:
+        for entity in self._declared[2:]:
             entity.undeclare()
         self._declared = []
         if self._outbound is not session and self._outbound is not None:
@@ -276,17 +295,49 @@ class WyndaService:
             self._idle = False
             self._wake.set()
 
+    def _on_miss(self, miss: zenoh_ext.Miss) -> None:
+        """Zenoh's thread: a publisher's samples are lost for good (its cache no longer holds
+        them). Enqueue only; the worker attributes and logs it."""
+        self._misses.append((str(miss.source), int(miss.nb)))
+        self._wake.set()
+
     def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
         popleft = self._queue.popleft
         messages: list[tuple[str, bytes, str]] = []
         append = messages.append
         prefix, suffix = len(_PLANT_PREFIX), len(_SAMPLE_SUFFIX)
+        sources = self._sources if self._unattributed else None
         for _ in range(min(limit, len(self._queue))):
             sample = popleft()
             key = str(sample.key_expr)
-            append((key[prefix : len(key) - suffix], sample.payload.to_bytes(),
-                    str(sample.encoding)))
+            plant_id = key[prefix : len(key) - suffix]
+            if sources is not None:
+                info = sample.source_info
+                if info is not None and info.source_id is not None:
+                    sources[str(info.source_id)] = plant_id
+            append((plant_id, sample.payload.to_bytes(), str(sample.encoding)))
         return messages
+
+    def _note_misses(self) -> None:
+        """Count the queued Miss notifications per plant (once their publisher is known).
+
+        The lost samples need no further accounting here: the plant's next applied sample
+        jumps its seq, which the fleet counts in `gaps` / `unrecovered` and reports once on
+        …/error with code ``gap``."""
+        while self._misses:
+            source, nb = self._misses.popleft()
+            self.counters.missed += nb
+            self._unattributed[source] = self._unattributed.get(source, 0) + nb
+        for source in list(self._unattributed):
+            plant_id = self._sources.get(source)
+            if plant_id is None:
+                continue
+            nb = self._unattributed.pop(source)
+            self.missed_by_plant[plant_id] = self.missed_by_plant.get(plant_id, 0) + nb
+            log.warning("%d message(s) of %s (publisher %s) missed: no longer in the device's "
+                        "cache, not recoverable", nb, plant_id, source)
+        if not self._unattributed:
+            self._sources.clear()
 
     def _work(self) -> None:
         s = self.settings
@@ -305,6 +356,8 @@ class WyndaService:
                 self._wake.clear()
                 self._idle = False
             messages = self._drain(s.batch_max)
+            if self._misses or self._unattributed:
+                self._note_misses()
             now = time.monotonic()
             if messages:
                 with self._lock:
@@ -338,10 +391,11 @@ class WyndaService:
                 span = max(now - t0, 1e-9)
                 c = self.counters
                 log.info("throughput: %.0f samples/s received, %.0f applied; %d plants; "
-                         "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps",
+                         "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps "
+                         "(unrecovered); %d messages missed by zenoh",
                          (c.received - received0) / span, (c.applied - applied0) / span,
                          len(self.fleet), len(self._queue), self._capacity, self._dropped,
-                         c.rejected, c.duplicates, c.gaps)
+                         c.rejected, c.duplicates, c.gaps, c.missed)
                 last_log = (now, c.received, c.applied)
 
     def _publish(self, result: IngestResult) -> None:
@@ -550,6 +604,23 @@ class WyndaService:
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:
         self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
+
+
+def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,
+                         callback: Callable[[zenoh.Sample], None]
+                         ) -> zenoh_ext.AdvancedSubscriber[None]:
+    """The sample subscriber: history on start and for late publishers (from the devices'
+    caches), recovery of missed samples through the publishers' heartbeats."""
+    history = zenoh_ext.HistoryConfig(
+        detect_late_publishers=True,
+        max_samples=settings.history_max_samples or None,
+        max_age=settings.history_max_age_s,
+    )
+    return zenoh_ext.declare_advanced_subscriber(
+        session, keys.plant_wildcard(PlantTopic.SAMPLE), callback, history=history,
+        recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        subscriber_detection=False,
+    )
 
 
 def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str

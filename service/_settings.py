@@ -146,6 +146,16 @@ class ServiceSettings(BaseSettings):
     stats_interval_s: float = Field(
         10.0, gt=0, allow_inf_nan=False, description="period of the throughput log line, s"
     )
+    history_max_samples: int = Field(
+        0, ge=0,
+        description="on start (and for each device publisher that appears), fetch at most this "
+        "many cached messages per plant from the devices' advanced-publisher caches; 0: "
+        "everything the caches hold (already applied samples are dropped as duplicates)",
+    )
+    history_max_age_s: float | None = Field(
+        None, gt=0, allow_inf_nan=False,
+        description="fetch only cached messages younger than this, s; unset: any age",
+    )
 
     @field_validator("log_level", mode="before")
     @classmethod
