@@ -19,12 +19,22 @@ Threads and why:
 
 Samples arrive through a Zenoh *advanced* subscriber: on start it fetches what the devices'
 advanced publishers still cache (history, also for publishers that appear later), and it
-recovers samples it missed by following the publishers' heartbeats, holding a publisher's later
-samples back until the missing ones are recovered or declared lost. So each device publisher's
-samples reach the queue in order; a replay of what was applied before a restart is dropped by
-the seq watermark (duplicates), and what could not be recovered shows up as a seq jump (a gap).
-Zenoh's Miss notifications (cache exceeded) are only queued by their callback; the worker logs
-and counts them (per plant, in messages).
+recovers samples it missed by following the publishers' heartbeats. A replay of what was
+applied before a restart is dropped by the seq watermark (duplicates). That is not the whole
+story: after a restart a publisher's live sample can overtake its history, and zenoh-ext then
+starts that publisher's state at the live sample and discards the older history as stale. So
+the fleet holds a plant's samples after a hole in its seq (its reorder buffer, up to
+``reorder_window_ms``), and the worker answers a plant that begins to hold with a *repair
+fetch*: a plain query of that plant's caches (`_repair`), whose replies join the queue like
+any sample. The hole fills and everything is applied in seq order; a hole still open when the
+window ends is given up by `Fleet.expire`, which the worker calls whenever a deadline passes,
+samples or not: a gap, counted and reported. Zenoh's Miss notifications (cache exceeded) are
+only queued by their callback; the worker logs and counts them (per plant, in messages).
+
+Stop: while samples are held, the subscriber stays up for the rest of their window (the hole
+may still fill); once it is undeclared and the queue is drained, what is still held is applied
+(holes counted as gaps) before the final checkpoint. Held samples are never persisted: a
+checkpoint records the last applied seq, and after a crash the caches replay the rest.
 
 Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
 message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next applied
@@ -34,6 +44,7 @@ sample then shows the hole as a gap. The queue never blocks Zenoh's threads.
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
 import queue
@@ -78,6 +89,7 @@ log = logging.getLogger("wynda.service")
 _PLANT_PREFIX: Final = keys.PREFIX + "/plant/"
 _SAMPLE_SUFFIX: Final = "/" + PlantTopic.SAMPLE.value
 _STOP: Final = object()
+_REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
@@ -115,6 +127,9 @@ class _Counters:
         self.received = self.applied = self.rejected = self.duplicates = self.gaps = 0
         self.params = self.alerts = self.errors = 0
         self.missed = 0  # messages Zenoh declared unrecoverable (Miss notifications)
+        self.reordered = 0  # samples held back behind a hole, then applied in order
+        self.repairs = 0  # repair fetches sent (a plant's reorder buffer began to hold)
+        self.repairs_skipped = 0  # not sent: still waiting for a free slot when the window ended
 
     def add(self, result: IngestResult) -> None:
         self.received += result.received
@@ -122,6 +137,7 @@ class _Counters:
         self.rejected += result.rejected
         self.duplicates += result.duplicates
         self.gaps += result.gaps
+        self.reordered += result.reordered
 
 
 class WyndaService:
@@ -142,7 +158,15 @@ class WyndaService:
         s = self.settings
         self.fleet = Fleet(max_plants=s.max_plants, error_reports_per_s=s.error_reports_per_s,
                            error_burst=s.error_burst, register_rate_per_s=s.register_rate_per_s,
-                           register_burst=s.register_burst)
+                           register_burst=s.register_burst,
+                           reorder_window_s=s.reorder_window_ms / 1000.0,
+                           reorder_max_samples=s.reorder_max_samples,
+                           reorder_max_bytes=s.reorder_max_bytes)
+        # Repair fetches: free slots (released when a fetch ends), and the plants waiting for
+        # one, oldest first, with the time after which a fetch is pointless (the hole is
+        # given up by then). Both only touched by the worker, but the release.
+        self._repairs = threading.Semaphore(_REPAIRS_IN_FLIGHT)
+        self._repair_queue: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[Any] = collections.deque()
@@ -256,6 +280,11 @@ class WyndaService:
         """Stop cleanly: no new samples, drain the queue, final checkpoint, close."""
         if self._session is None:
             return
+        # Samples held behind a hole get the rest of their reorder window, while the
+        # subscriber still delivers (the worker gives up each hole when its window ends).
+        until = time.monotonic() + self.fleet.reorder_window
+        while self.fleet.holding and time.monotonic() < until and self.running:
+            time.sleep(0.01)
         session, self._session = self._session, None
         for entity in self._declared[1::-1]:  # the subscriber first: nothing new comes in
             entity.undeclare()
@@ -360,18 +389,12 @@ class WyndaService:
                 self._note_misses()
             now = time.monotonic()
             if messages:
-                with self._lock:
-                    try:
-                        result = self.fleet.ingest(messages, now)
-                    except Exception:  # a bug must not kill the service's only worker
-                        log.exception("ingest of %d messages failed", len(messages))
-                        result = IngestResult(received=len(messages),
-                                              rejected=len(messages))  # messages, not rows
-                    self.counters.add(result)
-                try:
-                    self._publish(result)
-                except zenoh.ZError as exc:  # e.g. the session closing under us
-                    log.error("publishing %d updates failed: %s", len(result.out.params), exc)
+                self._run_fleet(functools.partial(self.fleet.ingest, messages, now),
+                                f"ingest of {len(messages)} messages", len(messages))
+            if self.fleet.next_deadline <= now:  # (also when no sample arrives)
+                self._run_fleet(functools.partial(self.fleet.expire, now), "reorder expiry", 0)
+            if self._repair_queue:
+                self._repair()
             if self._save_soon and now >= save_soon_due:
                 save_soon_due = now + SAVE_SOON_S
                 with self._lock:  # only the plants whose registry entry changed
@@ -392,11 +415,87 @@ class WyndaService:
                 c = self.counters
                 log.info("throughput: %.0f samples/s received, %.0f applied; %d plants; "
                          "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps "
-                         "(unrecovered); %d messages missed by zenoh",
+                         "(unrecovered); %d messages missed by zenoh; reordering: %d held "
+                         "now, %d applied after a hole filled, %d repair fetches",
                          (c.received - received0) / span, (c.applied - applied0) / span,
                          len(self.fleet), len(self._queue), self._capacity, self._dropped,
-                         c.rejected, c.duplicates, c.gaps, c.missed)
+                         c.rejected, c.duplicates, c.gaps, c.missed, self.fleet.held_samples,
+                         c.reordered, c.repairs)
                 last_log = (now, c.received, c.applied)
+        # Nothing more can arrive: what is still held is applied, its holes counted as gaps.
+        if self.fleet.holding:
+            self._run_fleet(functools.partial(self.fleet.expire, time.monotonic(),
+                                              everything=True),
+                            "the final reorder flush", 0)
+
+    def _run_fleet(self, call: Callable[[], IngestResult], what: str, messages: int) -> None:
+        """One Fleet call of the worker (an ingest, an expiry) under the lock; its counts,
+        what it publishes and the repair fetches it asks for."""
+        with self._lock:
+            try:
+                result = call()
+            except Exception:  # a bug must not kill the service's only worker
+                log.exception("%s failed", what)
+                result = IngestResult(received=messages, rejected=messages)  # messages, not rows
+            self.counters.add(result)
+        try:
+            self._publish(result)
+        except zenoh.ZError as exc:  # e.g. the session closing under us
+            log.error("publishing %d updates failed: %s", len(result.out.params), exc)
+        if result.holes:
+            now = time.monotonic()
+            for plant_id in result.holes:
+                self._repair_queue.setdefault(plant_id, now + self.fleet.reorder_window)
+            self._repair()
+
+    def _repair(self) -> None:
+        """Send the waiting repair fetches: ask the devices' sample caches directly for what
+        they hold of the plants whose reorder buffers began to hold samples behind a hole.
+
+        The advanced subscriber cannot always fill such a hole itself: after a restart, a
+        publisher's live sample that reaches it before that publisher's history makes its
+        per-publisher state start there, and the older history is then discarded as stale.
+        A plain query of the caches (`<key>/@adv/**`, the queryables of the devices'
+        advanced publishers) bypasses that state; its replies join the ingest queue like
+        any sample, the reorder buffer puts them in order, and what was applied already is
+        dropped as duplicates. The Fleet asks at most once per reorder window per plant; at
+        most `_REPAIRS_IN_FLIGHT` are outstanding, the others wait in `_repair_queue` (the
+        worker sends them as slots free up, until their hole's window is over)."""
+        session = self._session
+        queue = self._repair_queue
+        if session is None:
+            queue.clear()
+            return
+        timeout = max(self.fleet.reorder_window, 0.1)
+        now = time.monotonic()
+        while queue:
+            plant_id, until = next(iter(queue.items()))
+            if until <= now:
+                del queue[plant_id]
+                self.counters.repairs_skipped += 1
+                continue
+            if not self._repairs.acquire(blocking=False):
+                return
+            del queue[plant_id]
+            done = _Once(self._repairs.release)
+            try:
+                session.get(f"{keys.plant_key(plant_id, PlantTopic.SAMPLE)}/@adv/**",
+                            zenoh.handlers.Callback(self._on_repair_reply, done),
+                            target=zenoh.QueryTarget.ALL,
+                            consolidation=zenoh.ConsolidationMode.NONE,
+                            accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout)
+            except (zenoh.ZError, InvalidArgumentError) as exc:
+                done()
+                log.warning("repair fetch for %s failed: %s", plant_id, exc)
+                continue
+            self.counters.repairs += 1
+            log.debug("%s: a hole in its seq; fetching the device's cached samples", plant_id)
+
+    def _on_repair_reply(self, reply: zenoh.Reply) -> None:
+        """Zenoh's thread: a cached sample from a repair fetch joins the ingest queue."""
+        sample = reply.ok
+        if sample is not None:
+            self._on_sample(sample)
 
     def _publish(self, result: IngestResult) -> None:
         session = self._outbound
@@ -604,6 +703,20 @@ class WyndaService:
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:
         self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
+
+
+class _Once:
+    """Calls `action` the first time it is called (a query's end, or its failure)."""
+
+    def __init__(self, action: Callable[[], object]) -> None:
+        self._action: Callable[[], object] | None = action
+        self._lock = threading.Lock()
+
+    def __call__(self) -> None:
+        with self._lock:
+            action, self._action = self._action, None
+        if action is not None:
+            action()
 
 
 def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,

@@ -19,7 +19,11 @@ Ingest of one micro-batch (`Fleet.ingest`):
    (`schemas.decode_samples_fast`), whose verdicts equal the pydantic models';
 3. order: per plant, rows keep their arrival order; a row is applied only if its seq exceeds
    every seq before it (the last applied one and those earlier in the batch): smaller or equal
-   ones are duplicates, dropped and counted; jumps are counted as gaps;
+   ones are duplicates, dropped and counted. A plant whose rows jump (or that holds samples
+   already) goes through its reorder buffer instead (with ``reorder_window_s`` > 0): a row
+   after a hole is held, and applied in seq order once the hole fills; a hole still open
+   after the window (`Fleet.expire`, driven by the caller's clock) is counted as a gap, as a
+   jump is at once without a window. Only such plants pay for a Python loop;
 4. Ψ: built server-side from y and u for plants with a library, one `psi_batch` per
    (library, dt);
 5. step: in rounds — round r holds the r-th applied row of every plant, and all rounds go to
@@ -36,9 +40,11 @@ Ingest of one micro-batch (`Fleet.ingest`):
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -88,6 +94,9 @@ _SEQ_HINT_BYTES: Final = 4096  # refused payloads up to this size are parsed for
 _VECTOR_MIN: Final = 8  # fewer single Samples of one layout are decoded one by one
 _ARRIVAL_STRIDE: Final = 2 * limits.MAX_BATCH  # rows of one message sort within its index
 ALERT_HISTORY: Final = 16  # DriftAlerts kept per plant (in its ModelSnapshot and the store)
+# What a held sample costs besides its float64 values: the _Held record, its small arrays'
+# headers, the dict / heap / deque entries (measured ≈ 500 B with u and Ψ; rounded up).
+HELD_OVERHEAD_BYTES: Final = 640
 
 
 def observer_from_spec(spec: PlantSpec, x0: np.ndarray | None = None) -> WyNDAObserver:
@@ -214,6 +223,63 @@ class Plant:
     alert_count: int = 0  # alerts ever raised or cleared (changes the model's cache key)
     open_alert: str | None = None  # the alert_id of an alarm not yet cleared
     state_bytes: int = 0  # plant_state_bytes(n, p), counted against Fleet.max_state_bytes
+    reorder: _Reorder | None = None  # samples held back behind a hole in its seq (rarely any)
+    repair_after: float = -math.inf  # no new repair request for this plant before this time
+
+
+@dataclass(slots=True)
+class _Held:
+    """One sample held back by a reorder buffer: copies of its row."""
+
+    seq: int
+    t: float
+    y: np.ndarray
+    u: np.ndarray | None
+    psi: np.ndarray | None
+    arrived: float  # the caller's `now` when it arrived
+    nbytes: int  # what it counts against Fleet.reorder_max_bytes
+
+
+class _Reorder:
+    """A plant's reorder buffer: the samples that arrived after a hole in its seq, waiting for
+    the hole to fill. Held samples are always above the watermark and leave in seq order
+    (the lowest first), so a min-heap of their seqs is all the ordering needed; `arrivals`
+    gives the oldest one still held (entries that left are skipped lazily)."""
+
+    __slots__ = ("arrivals", "heap", "pushed", "rows")
+
+    def __init__(self) -> None:
+        self.rows: dict[int, _Held] = {}
+        self.heap: list[int] = []
+        self.arrivals: deque[_Held] = deque()
+        self.pushed: float | None = None  # the deadline of this plant's entry in Fleet._due
+
+    def add(self, held: _Held) -> None:
+        self.rows[held.seq] = held
+        heapq.heappush(self.heap, held.seq)
+        self.arrivals.append(held)
+
+    def lowest(self) -> int:
+        return self.heap[0]
+
+    def pop_lowest(self) -> _Held:
+        return self.rows.pop(heapq.heappop(self.heap))
+
+    def oldest_arrival(self) -> float:
+        arrivals, rows = self.arrivals, self.rows
+        while rows.get(arrivals[0].seq) is not arrivals[0]:
+            arrivals.popleft()
+        return arrivals[0].arrived
+
+
+@dataclass(order=True, slots=True)
+class _Due:
+    """An entry of Fleet's deadline heap: current while it is its buffer's `pushed`."""
+
+    deadline: float
+    tie: int
+    plant: Plant = field(compare=False)
+    buf: _Reorder = field(compare=False)
 
 
 class _Group:
@@ -242,10 +308,13 @@ class _Group:
         self.nis = np.zeros(cap)
         self.dirty = np.zeros(cap, dtype=bool)  # stepped since the last checkpoint
         self.posterior = np.zeros(cap, dtype=bool)  # x_hat holds x̂(k|k) of a step this run
+        self.holds = np.zeros(cap, dtype=bool)  # the plant's reorder buffer holds samples
+        self.holding = 0  # how many plants of the group hold some (0: the fast path only)
 
     _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps",
                       "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
-                      "x_hat", "theta", "theta_std", "innovation", "nis", "dirty", "posterior")
+                      "x_hat", "theta", "theta_std", "innovation", "nis", "dirty", "posterior",
+                      "holds")
 
     def _fit(self) -> None:
         """Grow the per-slot arrays to the bank's capacity (the bank doubles when full)."""
@@ -272,6 +341,7 @@ class _Group:
         self.last_publish[slot] = -math.inf
         self.awaiting_x0[slot] = False
         self.posterior[slot] = False
+        self.holds[slot] = False  # (the Fleet has discarded the slot's held samples)
         self.psi_group[slot] = -1
         self.drift.clear(slot)
 
@@ -297,6 +367,8 @@ class IngestResult:
     rejected: int = 0
     duplicates: int = 0
     gaps: int = 0
+    reordered: int = 0  # samples that were held back behind a hole, then applied in order
+    holes: list[str] = field(default_factory=list)  # plants that began to hold: worth a repair
     out: Outgoing = field(default_factory=Outgoing)
 
 
@@ -446,21 +518,42 @@ class Fleet:
       ``unknown_reports_per_s`` (bursts of ``unknown_burst``) for all unknown ids together, so
       that a stream of ever new ids cannot turn every message into a published report.
       Every refused sample is counted whether reported or not.
+
+    Reordering (``reorder_window_s`` > 0; 0, the default here, applies a jump at once): a
+    sample whose seq is more than one above its plant's watermark is not applied but held in
+    the plant's reorder buffer, for the missing ones to arrive (a history fetch after a
+    restart, a repair query). Held samples are applied in seq order as soon as the hole before
+    them fills; one that arrives twice, or that the plant moved past, is a duplicate. When the
+    oldest held sample has waited ``reorder_window_s`` (see `expire`), the lowest hole is given
+    up: it is counted as a gap and reported exactly as without the buffer, and the samples
+    after it are applied. A plant holds at most ``reorder_max_samples`` samples and all plants
+    together at most ``reorder_max_bytes`` (`HELD_OVERHEAD_BYTES` plus the values per sample);
+    a sample that finds no room gives up its plant's lowest hole instead (or, if the plant
+    holds nothing, is applied at once with its gap). In-order samples never touch the buffer:
+    a group with no plant holding anything takes the vectorised path unchanged.
     """
 
     def __init__(self, *, max_plants: int = 100_000, error_reports_per_s: float = 2.0,
                  error_burst: int = 5, register_rate_per_s: float = 1000.0,
                  register_burst: int = 10_000, max_state_bytes: int = 4 * 1024**3,
-                 unknown_reports_per_s: float = 20.0, unknown_burst: int = 100) -> None:
+                 unknown_reports_per_s: float = 20.0, unknown_burst: int = 100,
+                 reorder_window_s: float = 0.0, reorder_max_samples: int = 4096,
+                 reorder_max_bytes: int = 64 * 1024**2) -> None:
         for name, value in (("max_plants", max_plants), ("error_reports_per_s",
                             error_reports_per_s), ("error_burst", error_burst),
                             ("register_rate_per_s", register_rate_per_s),
                             ("register_burst", register_burst),
                             ("max_state_bytes", max_state_bytes),
                             ("unknown_reports_per_s", unknown_reports_per_s),
-                            ("unknown_burst", unknown_burst)):
+                            ("unknown_burst", unknown_burst),
+                            ("reorder_max_samples", reorder_max_samples),
+                            ("reorder_max_bytes", reorder_max_bytes)):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise InvalidArgumentError(name, "a finite number > 0", repr(value)[:40])
+        if not (isinstance(reorder_window_s, int | float) and math.isfinite(reorder_window_s)
+                and reorder_window_s >= 0):
+            raise InvalidArgumentError("reorder_window_s", "a finite number >= 0",
+                                       repr(reorder_window_s)[:40])
         self.max_plants = max_plants
         self.error_rate = error_reports_per_s
         self.error_burst = float(error_burst)
@@ -482,6 +575,16 @@ class Fleet:
         self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
         self._specs: dict[bytes, _SharedSpec] = {}
         self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
+        self.reorder_window = float(reorder_window_s)
+        self.reorder_max_samples = int(reorder_max_samples)
+        self.reorder_max_bytes = int(reorder_max_bytes)
+        self.held_samples = 0  # samples held in all reorder buffers
+        self.held_bytes = 0  # what they count against reorder_max_bytes
+        self.holding = 0  # plants whose reorder buffer holds samples
+        # When each holding plant's oldest held sample expires (a heap); an entry is current
+        # while its deadline is its buffer's `pushed`, else skipped when it comes up.
+        self._due: list[_Due] = []
+        self._tie = itertools.count()
 
     # --- registry ---------------------------------------------------------------------------
 
@@ -624,6 +727,7 @@ class Fleet:
                 self._psi_users[gid] = (key, users - 1)
             else:
                 del self._psi_users[gid], self._psi_libs[gid], self._psi_groups[key]
+        self._discard_held(plant)
         group.bank.remove(plant.slot)
         group.clear_slot(plant.slot)
         del group.plants[plant.slot]
@@ -640,8 +744,9 @@ class Fleet:
         return plant
 
     def reset(self, plant_id: str) -> Plant:
-        """Start the plant's observer afresh in a new epoch; the seq watermark and the
-        counters stay (PROTOCOL.md rule 5)."""
+        """Start the plant's observer afresh in a new epoch; the seq watermark, the counters
+        and any samples held for reordering stay (PROTOCOL.md rule 5: they are the plant's
+        next samples, applied to the new epoch once their hole fills or expires)."""
         plant = self.get(plant_id)
         group, slot = plant.group, plant.slot
         group.bank.set(slot, observer_from_spec(plant.spec))
@@ -922,19 +1027,24 @@ class Fleet:
             self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group, result,
                              now)
 
-    def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float) -> None:
-        """Order, deduplicate, build Ψ, step in rounds and schedule publishing for one group."""
-        if not rows.slots:
+    def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float,
+               expiring: Sequence[int] = (), everything: bool = False) -> None:
+        """Order, deduplicate, build Ψ, step in rounds and schedule publishing for one group.
+
+        `expiring`: slots whose reorder deadline has passed (`expire`), to be given up even
+        if none of their samples is in `rows`; `everything`: give up every hole they hold."""
+        if not rows.slots and not expiring:
             return
         n, p = group.n, group.p
         counts = np.asarray(rows.counts, dtype=np.int64)
         slots = np.repeat(np.asarray(rows.slots, dtype=np.int64), counts)
-        seq = np.concatenate(rows.seq)
+        seq = np.concatenate(rows.seq) if rows.seq else np.empty(0, dtype=np.int64)
         total = seq.shape[0]
 
         # Each plant's rows in arrival order (messages decoded by different paths are
         # collected out of order; the arrival key restores it).
-        order = np.lexsort((np.concatenate(rows.arrival), slots))
+        order = (np.lexsort((np.concatenate(rows.arrival), slots)) if total
+                 else np.empty(0, dtype=np.int64))
         slots, seq = slots[order], seq[order]
         starts = np.ones(total, dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
@@ -946,10 +1056,27 @@ class Fleet:
             applied = seq > group.last_seq[slots]
         else:
             applied = self._sequential_mask(slots, seq, group.last_seq)
-        dup = ~applied
         # Gaps, against the previous applied row of the same plant (or the watermark).
         prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
         jump = np.where(applied & (prev_applied != _NO_SEQ), seq - prev_applied - 1, 0)
+        # Plants with a jump, or with samples held, go through their reorder buffer (one
+        # Python loop per such plant); all the others keep the vectorised rule above.
+        slow: np.ndarray | None = None
+        if self.reorder_window > 0.0 and (group.holding or expiring or jump.any()):
+            picked = jump > 0
+            if group.holding:
+                picked |= group.holds[slots]
+            slow = np.unique(np.concatenate([slots[picked],
+                                             np.asarray(expiring, dtype=np.int64)]))
+            if slow.size:
+                in_slow = np.isin(slots, slow)
+                applied &= ~in_slow
+                jump[in_slow] = 0
+                dup = ~applied & ~in_slow
+            else:
+                slow = None
+        if slow is None:
+            dup = ~applied
         n_dup = int(dup.sum())
         if n_dup:
             np.add.at(group.duplicates, slots[dup], 1)
@@ -964,19 +1091,28 @@ class Fleet:
             group.dirty[slots[jump > 0]] = True
 
         keep = np.flatnonzero(applied)
-        if keep.size == 0:
+        # (Samples released from reorder buffers are appended to `rows` as new columns.)
+        more = None if slow is None else self._reorder(group, rows, slow, slots, seq, order,
+                                                       now, everything, result)
+        # What to step, each plant's rows together and in order: `source` is each row's
+        # index in the concatenated columns.
+        slots, source, seq = slots[keep], order[keep], seq[keep]
+        if more is not None:
+            slots, source, seq = (np.concatenate([slots, more[0]]),
+                                  np.concatenate([source, more[1]]),
+                                  np.concatenate([seq, more[2]]))
+            total = sum(int(part.shape[0]) for part in rows.seq)
+        if slots.size == 0:
             return
         # Rounds: the r-th applied row of each plant is stepped in round r, all rounds in
-        # one bank call. `source` maps each stepped row to its row in the concatenated
-        # columns, so every column is gathered once.
-        slots = slots[keep]
+        # one bank call; every column is gathered once, through `source`.
         starts = np.ones(slots.shape[0], dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
         position = np.arange(slots.shape[0])
         rank = position - np.maximum.accumulate(np.where(starts, position, 0))
         by_round = np.argsort(rank, kind="stable")
-        source = order[keep][by_round]
-        slots, seq = slots[by_round], seq[keep][by_round]
+        source = source[by_round]
+        slots, seq = slots[by_round], seq[by_round]
         bounds = np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2))
         t = np.concatenate(rows.t)[source]
         Y = np.concatenate(rows.y).reshape(-1, n)[source]
@@ -1075,6 +1211,232 @@ class Fleet:
             for part, seq in zip(rows.u, rows.seq, strict=True)
         ]
         return np.concatenate(parts)
+
+    # --- reordering -------------------------------------------------------------------------
+
+    @property
+    def next_deadline(self) -> float:
+        """When `expire` has something to do at the earliest (inf: nothing is held). May be
+        early, never late."""
+        return self._due[0].deadline if self._due else math.inf
+
+    def held(self, plant_id: str) -> int:
+        """How many samples of the plant its reorder buffer holds."""
+        buf = self.get(plant_id).reorder
+        return 0 if buf is None else len(buf.rows)
+
+    def expire(self, now: float, *, everything: bool = False) -> IngestResult:
+        """Give up the holes that have been waited for long enough: for each plant whose
+        oldest held sample arrived ``reorder_window_s`` or more before `now`, its lowest hole
+        is counted as a gap (and reported), the samples after it are applied, and so on
+        while the next hole's wait is over too. The caller runs it whenever `now` reaches
+        `next_deadline`, whether samples arrive or not. `everything`: give up every hole of
+        every plant now (when no more samples can arrive, e.g. at shutdown)."""
+        result = IngestResult()
+        chosen: list[Plant] = []
+        if everything:
+            chosen = [plant for plant in self.plants.values() if plant.reorder is not None]
+            self._due.clear()
+            for plant in chosen:
+                cast("_Reorder", plant.reorder).pushed = None
+        else:
+            due = self._due
+            while due and due[0].deadline <= now:
+                entry = heapq.heappop(due)
+                plant, buf = entry.plant, entry.buf
+                if plant.reorder is not buf or buf.pushed != entry.deadline:
+                    continue  # stale: the plant stopped holding, or has a newer entry
+                buf.pushed = None
+                actual = buf.oldest_arrival() + self.reorder_window
+                if actual <= now:
+                    chosen.append(plant)
+                else:  # the samples that set this deadline have left: wait for the rest
+                    self._push_due(plant, buf, actual)
+        by_group: dict[int, tuple[_Group, list[int]]] = {}
+        for plant in chosen:
+            by_group.setdefault(id(plant.group), (plant.group, []))[1].append(plant.slot)
+        for group, slots in by_group.values():
+            self._apply(group, _Rows(), result, now, expiring=slots, everything=everything)
+        return result
+
+    def _push_due(self, plant: Plant, buf: _Reorder, deadline: float) -> None:
+        buf.pushed = deadline
+        heapq.heappush(self._due, _Due(deadline, next(self._tie), plant, buf))
+
+    def _discard_held(self, plant: Plant) -> None:
+        """Forget what the plant holds (it is being removed or replaced)."""
+        buf = plant.reorder
+        if buf is None:
+            return
+        plant.reorder = None
+        self.held_samples -= len(buf.rows)
+        self.held_bytes -= sum(held.nbytes for held in buf.rows.values())
+        if buf.rows:
+            plant.group.holds[plant.slot] = False
+            plant.group.holding -= 1
+            self.holding -= 1
+
+    def _reorder(self, group: _Group, rows: _Rows, slow: np.ndarray, slots: np.ndarray,
+                 seq: np.ndarray, order: np.ndarray, now: float, everything: bool,
+                 result: IngestResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The plants `slow` through their reorder buffers. `slots` and `seq` are this
+        batch's rows sorted by plant and arrival, `order` their columns. Returns what to step
+        as (slots, columns, seq), each plant's rows together and in seq order; the samples
+        released from buffers are appended to `rows` as new columns."""
+        bounds = np.cumsum([0, *(int(part.shape[0]) for part in rows.seq)])
+        released: list[_Held] = []
+        out_slots: list[int] = []
+        out_cols: list[int] = []
+        out_seq: list[int] = []
+        lo = np.searchsorted(slots, slow, "left").tolist()
+        hi = np.searchsorted(slots, slow, "right").tolist()
+        for slot, a, b in zip(slow.tolist(), lo, hi, strict=True):
+            plant = group.plants[slot]
+            for s, item in self._plan(plant, seq[a:b].tolist(), order[a:b].tolist(), rows,
+                                      bounds, now, everything, result):
+                out_slots.append(slot)
+                out_seq.append(s)
+                if isinstance(item, _Held):
+                    out_cols.append(-1 - len(released))  # a placeholder, resolved below
+                    released.append(item)
+                else:
+                    out_cols.append(item)
+        cols = np.asarray(out_cols, dtype=np.int64)
+        if released:
+            placeholders = cols < 0
+            where = self._append_held(rows, released)
+            cols[placeholders] = int(bounds[-1]) + where[-1 - cols[placeholders]]
+        return np.asarray(out_slots, dtype=np.int64), cols, np.asarray(out_seq, dtype=np.int64)
+
+    def _plan(self, plant: Plant, seqs: list[int], cols: list[int], rows: _Rows,
+              bounds: np.ndarray, now: float, everything: bool, result: IngestResult
+              ) -> list[tuple[int, int | _Held]]:
+        """One plant's rows of this batch (`seqs` in arrival order, `cols` their columns)
+        through its reorder buffer. Returns what to apply, in seq order: (seq, a column of
+        this batch or a released `_Held`). Counts duplicates and gaps (and reports each gap)."""
+        group, slot = plant.group, plant.slot
+        high = int(group.last_seq[slot])  # the watermark once `out` is applied
+        buf = plant.reorder if plant.reorder is not None else _Reorder()
+        was_holding = bool(buf.rows)
+        out: list[tuple[int, int | _Held]] = []
+        dups = gaps = reordered = 0
+
+        def release() -> None:  # the held samples that follow `high` without a hole
+            nonlocal high, reordered
+            heap = buf.heap
+            while heap and heap[0] == high + 1:
+                held = buf.pop_lowest()
+                self.held_samples -= 1
+                self.held_bytes -= held.nbytes
+                high = held.seq
+                out.append((high, held))
+                reordered += 1
+
+        def give_up() -> None:  # the hole below the lowest held sample: a gap
+            nonlocal high, gaps, reordered
+            held = buf.pop_lowest()
+            self.held_samples -= 1
+            self.held_bytes -= held.nbytes
+            missing = held.seq - high - 1
+            gaps += missing
+            self._reject_gap(plant, held.seq, missing, now, result.out)
+            high = held.seq
+            out.append((high, held))
+            reordered += 1
+            release()
+
+        for s, col in zip(seqs, cols, strict=True):
+            while True:
+                if s <= high or s in buf.rows:
+                    dups += 1
+                    break
+                if high == _NO_SEQ or s == high + 1:
+                    out.append((s, col))
+                    high = s
+                    release()
+                    break
+                held = self._held_row(rows, bounds, group.n, group.p, s, col, now)
+                if (len(buf.rows) < self.reorder_max_samples
+                        and self.held_bytes + held.nbytes <= self.reorder_max_bytes):
+                    buf.add(held)
+                    self.held_samples += 1
+                    self.held_bytes += held.nbytes
+                    break
+                if buf.rows:  # no room: give up this plant's lowest hole, then look again
+                    give_up()
+                    continue
+                missing = s - high - 1  # no room even for one: applied at once, as a gap
+                gaps += missing
+                self._reject_gap(plant, s, missing, now, result.out)
+                out.append((s, col))
+                high = s
+                break
+        window = self.reorder_window
+        while buf.rows and (everything or buf.oldest_arrival() + window <= now):
+            give_up()
+
+        if dups:
+            group.duplicates[slot] += dups
+            result.duplicates += dups
+        if gaps:
+            group.gaps[slot] += gaps
+            result.gaps += gaps
+        if dups or gaps:
+            group.dirty[slot] = True
+        result.reordered += reordered
+        if buf.rows:
+            if not was_holding:
+                plant.reorder = buf
+                group.holds[slot] = True
+                group.holding += 1
+                self.holding += 1
+                if now >= plant.repair_after:  # worth asking the device's cache directly
+                    result.holes.append(plant.plant_id)
+                    plant.repair_after = now + window
+            if buf.pushed is None:
+                self._push_due(plant, buf, buf.oldest_arrival() + window)
+        elif was_holding:
+            plant.reorder = None
+            group.holds[slot] = False
+            group.holding -= 1
+            self.holding -= 1
+        return out
+
+    @staticmethod
+    def _held_row(rows: _Rows, bounds: np.ndarray, n: int, p: int, seq: int, col: int,
+                  now: float) -> _Held:
+        """Column `col` of `rows` as a `_Held` (copies: the batch's arrays are not kept)."""
+        part = int(np.searchsorted(bounds, col, "right")) - 1
+        at = col - int(bounds[part])
+        u_part, psi_part = rows.u[part], rows.psi[part]
+        y = np.array(rows.y[part].reshape(-1, n)[at])
+        u = None if u_part is None else np.array(u_part[at])
+        psi = None if psi_part is None else np.array(psi_part.reshape(-1, n, p)[at])
+        values = 1 + y.size + (0 if u is None else u.size) + (0 if psi is None else psi.size)
+        return _Held(seq, float(rows.t[part][at]), y, u, psi, now,
+                     8 * values + HELD_OVERHEAD_BYTES)
+
+    @staticmethod
+    def _append_held(rows: _Rows, released: list[_Held]) -> np.ndarray:
+        """Append released samples to `rows` as columns, one part per kind (with or without
+        u, Ψ); returns each one's column, counted from the first appended."""
+        kinds: dict[tuple[bool, bool], list[int]] = {}
+        for i, held in enumerate(released):
+            kinds.setdefault((held.u is not None, held.psi is not None), []).append(i)
+        where = np.empty(len(released), dtype=np.int64)
+        offset = 0
+        for (has_u, has_psi), members in kinds.items():
+            part = [released[i] for i in members]
+            rows.seq.append(np.array([held.seq for held in part], dtype=np.int64))
+            rows.t.append(np.array([held.t for held in part]))
+            rows.y.append(np.stack([held.y for held in part]))
+            rows.u.append(np.stack([cast("np.ndarray", held.u) for held in part])
+                          if has_u else None)
+            rows.psi.append(np.stack([cast("np.ndarray", held.psi) for held in part])
+                            if has_psi else None)
+            where[members] = offset + np.arange(len(members))
+            offset += len(members)
+        return where
 
     @staticmethod
     def _sequential_mask(slots: np.ndarray, seq: np.ndarray, watermark: np.ndarray

@@ -156,6 +156,23 @@ class ServiceSettings(BaseSettings):
         None, gt=0, allow_inf_nan=False,
         description="fetch only cached messages younger than this, s; unset: any age",
     )
+    reorder_window_ms: float = Field(
+        2000.0, ge=0, allow_inf_nan=False,
+        description="after a hole in a plant's seq, hold its later samples back this long for "
+        "the missing ones (the devices' caches answer a history or repair fetch within "
+        "milliseconds to a few hundred; Zenoh notices a lost last sample at the next 1 s "
+        "heartbeat) before counting the hole as a gap, ms; 0: a jump is a gap at once",
+    )
+    reorder_max_samples: int = Field(
+        4096, ge=1,
+        description="samples one plant may hold back at most; past it, its lowest hole is "
+        "counted as a gap",
+    )
+    reorder_max_bytes: int = Field(
+        64 * 1024**2, ge=1,
+        description="bytes all held-back samples may take together (values plus ~640 B "
+        "each); past it, a plant's hole is counted as a gap rather than waited for",
+    )
 
     @field_validator("log_level", mode="before")
     @classmethod

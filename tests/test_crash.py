@@ -5,8 +5,12 @@ The devices and the service both connect to a standalone Zenoh router (tests/_ro
 own child process), so the devices' sessions and their advanced publishers' caches survive the
 service. After each restart the service's advanced subscriber fetches the caches (history):
 what was applied before the last checkpoint is dropped as duplicates, the rest is applied in
-order. At the end every plant's θ̂ must equal an uninterrupted offline run on the same samples.
-Every process is stopped by its PID; traffic stays on 127.0.0.1."""
+order. When a device's live sample overtakes its history (zenoh-ext then discards that
+history as stale, in about every other run for some plants), the plant's reorder buffer holds
+the sample and a repair fetch of the device's cache fills the hole (tests/test_reorder.py).
+At the end every plant's θ̂ must equal an uninterrupted offline run on the same samples, with
+no gap and nothing applied twice. Every process is stopped by its PID; traffic stays on
+127.0.0.1."""
 
 from __future__ import annotations
 

@@ -86,7 +86,10 @@ def serve(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, Path]]
     with log.open("ab") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "wynda", "serve", "--listen", endpoint, "--data-dir",
-             str(tmp_path / "data"), "--log-level", "WARNING", "--max-plants", str(MAX_PLANTS)],
+             str(tmp_path / "data"), "--log-level", "WARNING", "--max-plants", str(MAX_PLANTS),
+             # Longer than the whole run: a reordered plant's hole always fills before it is
+             # given up, however slow the machine, so the expected counts are exact.
+             "--reorder-window-ms", "600000"],
             stdout=out, stderr=subprocess.STDOUT, env=env)
     try:
         yield proc, endpoint, log
@@ -214,17 +217,22 @@ HOSTILE_COUNTS = {
 def _seq_stream(rng: np.random.Generator, plant_id: str, traj: Any, n_ops: int
                 ) -> tuple[list[Msg], int, int, int, int]:
     """Valid samples of one plant with replays and reordering; returns the messages and the
-    rows, duplicates, gaps and applied rows the service must count (the rule: a row is
-    applied iff its seq exceeds every seq of the plant before it)."""
+    rows, duplicates, gaps and applied rows the service must count. The rule (PROTOCOL.md
+    "Ordering and sequence numbers", the service's reorder window being longer than the
+    test): the plant's first row sets the watermark; then a row at or below it, or already
+    held, is a duplicate; the next one is applied, with any held rows it makes consecutive;
+    one after a hole is held until the hole fills. Every hole here fills (a reorder sends the
+    skipped rows right after the later ones), so nothing is a gap."""
     key = keys.plant_key(plant_id, "sample")
     messages: list[Msg] = []
     next_seq = 0
     high = -1
+    held: set[int] = set()
     rows = dup = gaps = applied = 0
     limit = traj.y.shape[0]
 
     def emit(seqs: list[int]) -> None:
-        nonlocal high, rows, dup, gaps, applied
+        nonlocal high, rows, dup, applied
         if len(seqs) == 1:
             s = seqs[0]
             payload = codec.encode(Sample(seq=s, t=float(traj.t[s]), y=traj.y[s]))
@@ -233,13 +241,17 @@ def _seq_stream(rng: np.random.Generator, plant_id: str, traj: Any, n_ops: int
         messages.append((key, payload, MSGPACK_ENCODING))
         for s in seqs:
             rows += 1
-            if s > high:
-                if high >= 0:
-                    gaps += s - high - 1
+            if high >= 0 and (s <= high or s in held):
+                dup += 1
+            elif high < 0 or s == high + 1:
                 high = s
                 applied += 1
+                while high + 1 in held:
+                    held.remove(high + 1)
+                    high += 1
+                    applied += 1
             else:
-                dup += 1
+                held.add(s)
 
     for _ in range(n_ops):
         op = rng.choice(["next", "next", "single", "replay", "reorder"])
@@ -255,11 +267,12 @@ def _seq_stream(rng: np.random.Generator, plant_id: str, traj: Any, n_ops: int
         elif op == "replay" and next_seq > 0:
             a = int(rng.integers(0, next_seq))
             emit(list(range(a, min(next_seq, a + int(rng.integers(1, 25))))))
-        elif op == "reorder":  # later rows first, then the skipped ones (duplicates by then)
+        elif op == "reorder":  # later rows first, then the skipped ones (which fill the hole)
             skip = int(rng.integers(1, 6))
             emit(list(range(next_seq + skip, next_seq + skip + 5)))
             emit(list(range(next_seq, next_seq + skip)))
             next_seq += skip + 5
+    assert not held, "the plan leaves a hole open"
     return messages, rows, dup, gaps, applied
 
 

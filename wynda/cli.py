@@ -95,6 +95,7 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--register-rate", "register_rate_per_s", "R", float),
     Flag("--register-burst", "register_burst", "N", int),
     Flag("--stats-interval", "stats_interval_s", "S", float),
+    Flag("--reorder-window-ms", "reorder_window_ms", "MS", float),
     Flag("--log-level", "log_level", "LEVEL"),
 )
 """The settings a ``serve`` flag can set; the rest come from the environment or the TOML file."""
