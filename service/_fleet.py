@@ -244,7 +244,11 @@ class _Reorder:
     """A plant's reorder buffer: the samples that arrived after a hole in its seq, waiting for
     the hole to fill. Held samples are always above the watermark and leave in seq order
     (the lowest first), so a min-heap of their seqs is all the ordering needed; `arrivals`
-    gives the oldest one still held (entries that left are skipped lazily)."""
+    gives the oldest one still held (entries that left are skipped lazily, and the deque is
+    rebuilt when they outnumber the held ones, so it stays within twice the held count).
+
+    A buffer that empties stays the plant's while its entry in `Fleet._due` is pending (a new
+    hole reuses that entry), so the heap holds at most one current entry per plant."""
 
     __slots__ = ("arrivals", "heap", "pushed", "rows")
 
@@ -263,7 +267,10 @@ class _Reorder:
         return self.heap[0]
 
     def pop_lowest(self) -> _Held:
-        return self.rows.pop(heapq.heappop(self.heap))
+        held = self.rows.pop(heapq.heappop(self.heap))
+        if len(self.arrivals) > 2 * len(self.rows) + 8:
+            self.arrivals = deque(self.rows.values())  # (insertion order is arrival order)
+        return held
 
     def oldest_arrival(self) -> float:
         arrivals, rows = self.arrivals, self.rows
@@ -1235,18 +1242,25 @@ class Fleet:
         result = IngestResult()
         chosen: list[Plant] = []
         if everything:
-            chosen = [plant for plant in self.plants.values() if plant.reorder is not None]
             self._due.clear()
-            for plant in chosen:
-                cast("_Reorder", plant.reorder).pushed = None
+            for plant in self.plants.values():
+                if plant.reorder is not None:
+                    plant.reorder.pushed = None
+                    if plant.reorder.rows:
+                        chosen.append(plant)
+                    else:
+                        plant.reorder = None
         else:
             due = self._due
             while due and due[0].deadline <= now:
                 entry = heapq.heappop(due)
                 plant, buf = entry.plant, entry.buf
                 if plant.reorder is not buf or buf.pushed != entry.deadline:
-                    continue  # stale: the plant stopped holding, or has a newer entry
+                    continue  # stale: the plant was removed, or this entry was replaced
                 buf.pushed = None
+                if not buf.rows:  # the hole filled in time: the buffer goes
+                    plant.reorder = None
+                    continue
                 actual = buf.oldest_arrival() + self.reorder_window
                 if actual <= now:
                     chosen.append(plant)
@@ -1386,7 +1400,7 @@ class Fleet:
         result.reordered += reordered
         if buf.rows:
             if not was_holding:
-                plant.reorder = buf
+                plant.reorder = buf  # (or it was already: an empty one with an entry pending)
                 group.holds[slot] = True
                 group.holding += 1
                 self.holding += 1
@@ -1396,10 +1410,12 @@ class Fleet:
             if buf.pushed is None:
                 self._push_due(plant, buf, buf.oldest_arrival() + window)
         elif was_holding:
-            plant.reorder = None
             group.holds[slot] = False
             group.holding -= 1
             self.holding -= 1
+            if buf.pushed is None:
+                plant.reorder = None
+            # (else it stays until its pending deadline comes up, for a new hole to reuse)
         return out
 
     @staticmethod

@@ -287,6 +287,40 @@ def test_fleet_wide_byte_bound() -> None:
     assert_matches(fleet, "bb", _clean(spec, b, [0, 1, 2, 5]))
 
 
+def test_bookkeeping_stays_bounded_under_churn() -> None:
+    """Hostile-looking orders keep the buffer's side structures small: a long-held sample with
+    thousands of small holes opening and filling below it (pairs k+1, k), and thousands of
+    hold / fill episodes, leave at most one deadline entry for the plant and an arrival deque
+    within twice what is held."""
+    spec = psi_spec()
+    s = device_stream("churn", seed=23, n_samples=2200)
+    fleet = reorder_fleet([s], spec)
+    fleet.ingest([s.sample(0), s.sample(2100)], now=0.0)  # 2100 stays held throughout
+    for k in range(1, 2001, 2):
+        fleet.ingest([s.sample(k + 1), s.sample(k)], now=0.001 * k)
+        buf = fleet.plants["churn"].reorder
+        assert buf is not None
+        assert len(buf.arrivals) <= 2 * len(buf.rows) + 8
+        assert len(fleet._due) <= 1
+    assert fleet.held("churn") == 1
+    assert fleet.model("churn").last_seq == 2000
+    result = fleet.ingest([s.batch(2001, 2100)], now=1.5)
+    assert counts(result) == (99, 100, 0, 0, 1)
+    assert_matches(fleet, "churn", _clean(spec, s, range(2101)))
+    assert nothing_held(fleet)
+    assert counts(fleet.expire(10.0)) == (0, 0, 0, 0, 0)
+    assert fleet.plants["churn"].reorder is None  # freed once its deadline came up
+    assert fleet.next_deadline == float("inf")
+    t = 20.0
+    for k in range(2101, 2199, 2):  # episodes: a hole opens in one call, fills in the next
+        t += 0.001
+        assert fleet.ingest([s.sample(k + 1)], now=t).gaps == 0
+        assert fleet.ingest([s.sample(k)], now=t).applied == 2
+        assert len(fleet._due) <= 1
+    assert fleet.model("churn").last_seq == 2198
+    assert fleet.model("churn").gaps == 0
+
+
 # --------------------------------------------------------------------------- duplicates, batches
 
 
