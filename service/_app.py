@@ -37,8 +37,9 @@ may still fill); once it is undeclared and the queue is drained, what is still h
 checkpoint records the last applied seq, and after a crash the caches replay the rest.
 
 Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
-message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next applied
-sample then shows the hole as a gap. The queue never blocks Zenoh's threads.
+message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next sample
+then shows a hole, which the repair fetch fills if the device's cache still holds the message
+(else it becomes a gap). The queue never blocks Zenoh's threads.
 """
 
 from __future__ import annotations
@@ -416,11 +417,11 @@ class WyndaService:
                 log.info("throughput: %.0f samples/s received, %.0f applied; %d plants; "
                          "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps "
                          "(unrecovered); %d messages missed by zenoh; reordering: %d held "
-                         "now, %d applied after a hole filled, %d repair fetches",
+                         "now, %d applied after a hole filled, %d repair fetches (%d not sent)",
                          (c.received - received0) / span, (c.applied - applied0) / span,
                          len(self.fleet), len(self._queue), self._capacity, self._dropped,
                          c.rejected, c.duplicates, c.gaps, c.missed, self.fleet.held_samples,
-                         c.reordered, c.repairs)
+                         c.reordered, c.repairs, c.repairs_skipped)
                 last_log = (now, c.received, c.applied)
         # Nothing more can arrive: what is still held is applied, its holes counted as gaps.
         if self.fleet.holding:
@@ -460,7 +461,9 @@ class WyndaService:
         any sample, the reorder buffer puts them in order, and what was applied already is
         dropped as duplicates. The Fleet asks at most once per reorder window per plant; at
         most `_REPAIRS_IN_FLIGHT` are outstanding, the others wait in `_repair_queue` (the
-        worker sends them as slots free up, until their hole's window is over)."""
+        worker sends them as slots free up, until their hole's window is over). None is sent
+        while the ingest queue is more than half full: a fetch replays a whole cache, which
+        would only deepen an overload (those holes then become gaps, as before)."""
         session = self._session
         queue = self._repair_queue
         if session is None:
@@ -468,13 +471,14 @@ class WyndaService:
             return
         timeout = max(self.fleet.reorder_window, 0.1)
         now = time.monotonic()
+        congested = len(self._queue) > self._capacity // 2
         while queue:
             plant_id, until = next(iter(queue.items()))
             if until <= now:
                 del queue[plant_id]
                 self.counters.repairs_skipped += 1
                 continue
-            if not self._repairs.acquire(blocking=False):
+            if congested or not self._repairs.acquire(blocking=False):
                 return
             del queue[plant_id]
             done = _Once(self._repairs.release)
