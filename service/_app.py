@@ -1,6 +1,6 @@
 """The Zenoh shell around the fleet: `WyndaService` and `serve`.
 
-    devices ─put …/sample/<id>─▶ subscriber callback ─append─▶ ingest queue (bounded)
+    devices ─put …/sample/<id>─▶ advanced subscriber ─append─▶ ingest queue (bounded)
                                                                        │
                   worker thread ◀─────────── drains micro-batches ─────┘
                      │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
@@ -17,14 +17,35 @@ Threads and why:
 * The writer serialises checkpoints and writes SQLite off the hot path; the lock is held only
   while the banks are copied (a memcpy).
 
+Samples arrive through a Zenoh *advanced* subscriber: on start it fetches what the devices'
+advanced publishers still cache (history, also for publishers that appear later), and it
+recovers samples it missed by following the publishers' heartbeats. A replay of what was
+applied before a restart is dropped by the seq watermark (duplicates). That is not the whole
+story: after a restart a publisher's live sample can overtake its history, and zenoh-ext then
+starts that publisher's state at the live sample and discards the older history as stale. So
+the fleet holds a plant's samples after a hole in its seq (its reorder buffer, up to
+``reorder_window_ms``), and the worker answers a plant that begins to hold with a *repair
+fetch*: a plain query of that plant's caches (`_repair`), whose replies join the queue like
+any sample. The hole fills and everything is applied in seq order; a hole still open when the
+window ends is given up by `Fleet.expire`, which the worker calls whenever a deadline passes,
+samples or not: a gap, counted and reported. Zenoh's Miss notifications (cache exceeded) are
+only queued by their callback; the worker logs and counts them (per plant, in messages).
+
+Stop: while samples are held, the subscriber stays up for the rest of their window (the hole
+may still fill); once it is undeclared and the queue is drained, what is still held is applied
+(holes counted as gaps) before the final checkpoint. Held samples are never persisted: a
+checkpoint records the last applied seq, and after a crash the caches replay the rest.
+
 Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
-message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next applied
-sample then shows the hole as a gap. The queue never blocks Zenoh's threads.
+message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next sample
+then shows a hole, which the repair fetch fills if the device's cache still holds the message
+(else it becomes a gap). The queue never blocks Zenoh's threads.
 """
 
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
 import queue
@@ -40,6 +61,7 @@ from typing import Any, Final
 
 import numpy as np
 import zenoh
+import zenoh.ext as zenoh_ext
 
 from schemas import codec, keys
 from schemas.codec import Format
@@ -70,6 +92,7 @@ _SAMPLE_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.SAMPLE.value}/"
 _PARAMS_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.PARAMS.value}/"
 _ALERT_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.ALERT.value}/"
 _STOP: Final = object()
+_REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
@@ -106,6 +129,10 @@ class _Counters:
     def __init__(self) -> None:
         self.received = self.applied = self.rejected = self.duplicates = self.gaps = 0
         self.params = self.alerts = self.errors = 0
+        self.missed = 0  # messages Zenoh declared unrecoverable (Miss notifications)
+        self.reordered = 0  # samples held back behind a hole, then applied in order
+        self.repairs = 0  # repair fetches sent (a plant's reorder buffer began to hold)
+        self.repairs_skipped = 0  # not sent: still waiting for a free slot when the window ended
 
     def add(self, result: IngestResult) -> None:
         self.received += result.received
@@ -113,6 +140,7 @@ class _Counters:
         self.rejected += result.rejected
         self.duplicates += result.duplicates
         self.gaps += result.gaps
+        self.reordered += result.reordered
 
 
 class WyndaService:
@@ -133,10 +161,25 @@ class WyndaService:
         s = self.settings
         self.fleet = Fleet(max_plants=s.max_plants, error_reports_per_s=s.error_reports_per_s,
                            error_burst=s.error_burst, register_rate_per_s=s.register_rate_per_s,
-                           register_burst=s.register_burst)
+                           register_burst=s.register_burst,
+                           reorder_window_s=s.reorder_window_ms / 1000.0,
+                           reorder_max_samples=s.reorder_max_samples,
+                           reorder_max_bytes=s.reorder_max_bytes)
+        # Repair fetches: free slots (released when a fetch ends), and the plants waiting for
+        # one, oldest first, with the time after which a fetch is pointless (the hole is
+        # given up by then). Both only touched by the worker, but the release.
+        self._repairs = threading.Semaphore(_REPAIRS_IN_FLIGHT)
+        self._repair_queue: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[Any] = collections.deque()
+        # Miss notifications of the advanced subscriber: (source id, messages), appended by
+        # Zenoh's thread, handled by the worker. While some are unattributed the worker notes
+        # which publisher (source id) each sample comes from, to name the plant.
+        self._misses: collections.deque[tuple[str, int]] = collections.deque()
+        self._unattributed: dict[str, int] = {}
+        self._sources: dict[str, str] = {}  # source id -> plant id (filled only when needed)
+        self.missed_by_plant: dict[str, int] = {}
         self._capacity = s.queue_size
         self._dropped = 0
         self._idle = False
@@ -190,9 +233,10 @@ class WyndaService:
         try:
             self._zid = str(session.info.zid())
             self._started = time.monotonic()
+            subscriber = _advanced_subscriber(session, s, self._on_sample)
             self._declared = [
-                session.declare_subscriber(keys.plant_wildcard(PlantTopic.SAMPLE),
-                                           self._on_sample),
+                subscriber,
+                subscriber.sample_miss_listener(self._on_miss),
                 session.declare_queryable(keys.plant_wildcard(PlantTopic.REGISTER),
                                           self._on_register),
                 session.declare_queryable(keys.plant_wildcard(PlantTopic.MODEL),
@@ -239,8 +283,13 @@ class WyndaService:
         """Stop cleanly: no new samples, drain the queue, final checkpoint, close."""
         if self._session is None:
             return
+        # Samples held behind a hole get the rest of their reorder window, while the
+        # subscriber still delivers (the worker gives up each hole when its window ends).
+        until = time.monotonic() + self.fleet.reorder_window
+        while self.fleet.holding and time.monotonic() < until and self.running:
+            time.sleep(0.01)
         session, self._session = self._session, None
-        for entity in self._declared[:1]:  # the subscriber first: nothing new comes in
+        for entity in self._declared[1::-1]:  # the subscriber first: nothing new comes in
             entity.undeclare()
         self._stopping.set()
         self._wake.set()
@@ -254,7 +303,7 @@ class WyndaService:
         if not self._writes.empty():  # the writer died: save here rather than lose state
             assert self._store is not None
             self._store.save(final.records())
-        for entity in self._declared[1:]:
+        for entity in self._declared[2:]:
             entity.undeclare()
         self._declared = []
         if self._outbound is not session and self._outbound is not None:
@@ -278,16 +327,48 @@ class WyndaService:
             self._idle = False
             self._wake.set()
 
+    def _on_miss(self, miss: zenoh_ext.Miss) -> None:
+        """Zenoh's thread: a publisher's samples are lost for good (its cache no longer holds
+        them). Enqueue only; the worker attributes and logs it."""
+        self._misses.append((str(miss.source), int(miss.nb)))
+        self._wake.set()
+
     def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
         popleft = self._queue.popleft
         messages: list[tuple[str, bytes, str]] = []
         append = messages.append
         head = len(_SAMPLE_HEAD)
+        sources = self._sources if self._unattributed else None
         for _ in range(min(limit, len(self._queue))):
             sample = popleft()
-            append((str(sample.key_expr)[head:], sample.payload.to_bytes(),
-                    str(sample.encoding)))
+            plant_id = str(sample.key_expr)[head:]
+            if sources is not None:
+                info = sample.source_info
+                if info is not None and info.source_id is not None:
+                    sources[str(info.source_id)] = plant_id
+            append((plant_id, sample.payload.to_bytes(), str(sample.encoding)))
         return messages
+
+    def _note_misses(self) -> None:
+        """Count the queued Miss notifications per plant (once their publisher is known).
+
+        The lost samples need no further accounting here: the plant's next applied sample
+        jumps its seq, which the fleet counts in `gaps` / `unrecovered` and reports once on
+        …/error with code ``gap``."""
+        while self._misses:
+            source, nb = self._misses.popleft()
+            self.counters.missed += nb
+            self._unattributed[source] = self._unattributed.get(source, 0) + nb
+        for source in list(self._unattributed):
+            plant_id = self._sources.get(source)
+            if plant_id is None:
+                continue
+            nb = self._unattributed.pop(source)
+            self.missed_by_plant[plant_id] = self.missed_by_plant.get(plant_id, 0) + nb
+            log.warning("%d message(s) of %s (publisher %s) missed: no longer in the device's "
+                        "cache, not recoverable", nb, plant_id, source)
+        if not self._unattributed:
+            self._sources.clear()
 
     def _work(self) -> None:
         s = self.settings
@@ -306,20 +387,16 @@ class WyndaService:
                 self._wake.clear()
                 self._idle = False
             messages = self._drain(s.batch_max)
+            if self._misses or self._unattributed:
+                self._note_misses()
             now = time.monotonic()
             if messages:
-                with self._lock:
-                    try:
-                        result = self.fleet.ingest(messages, now)
-                    except Exception:  # a bug must not kill the service's only worker
-                        log.exception("ingest of %d messages failed", len(messages))
-                        result = IngestResult(received=len(messages),
-                                              rejected=len(messages))  # messages, not rows
-                    self.counters.add(result)
-                try:
-                    self._publish(result)
-                except zenoh.ZError as exc:  # e.g. the session closing under us
-                    log.error("publishing %d updates failed: %s", len(result.out.params), exc)
+                self._run_fleet(functools.partial(self.fleet.ingest, messages, now),
+                                f"ingest of {len(messages)} messages", len(messages))
+            if self.fleet.next_deadline <= now:  # (also when no sample arrives)
+                self._run_fleet(functools.partial(self.fleet.expire, now), "reorder expiry", 0)
+            if self._repair_queue:
+                self._repair()
             if self._save_soon and now >= save_soon_due:
                 save_soon_due = now + SAVE_SOON_S
                 with self._lock:  # only the plants whose registry entry changed
@@ -339,11 +416,91 @@ class WyndaService:
                 span = max(now - t0, 1e-9)
                 c = self.counters
                 log.info("throughput: %.0f samples/s received, %.0f applied; %d plants; "
-                         "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps",
+                         "queue %d/%d, %d dropped; %d rejected, %d duplicates, %d gaps "
+                         "(unrecovered); %d messages missed by zenoh; reordering: %d held "
+                         "now, %d applied after a hole filled, %d repair fetches (%d not sent)",
                          (c.received - received0) / span, (c.applied - applied0) / span,
                          len(self.fleet), len(self._queue), self._capacity, self._dropped,
-                         c.rejected, c.duplicates, c.gaps)
+                         c.rejected, c.duplicates, c.gaps, c.missed, self.fleet.held_samples,
+                         c.reordered, c.repairs, c.repairs_skipped)
                 last_log = (now, c.received, c.applied)
+        # Nothing more can arrive: what is still held is applied, its holes counted as gaps.
+        if self.fleet.holding:
+            self._run_fleet(functools.partial(self.fleet.expire, time.monotonic(),
+                                              everything=True),
+                            "the final reorder flush", 0)
+
+    def _run_fleet(self, call: Callable[[], IngestResult], what: str, messages: int) -> None:
+        """One Fleet call of the worker (an ingest, an expiry) under the lock; its counts,
+        what it publishes and the repair fetches it asks for."""
+        with self._lock:
+            try:
+                result = call()
+            except Exception:  # a bug must not kill the service's only worker
+                log.exception("%s failed", what)
+                result = IngestResult(received=messages, rejected=messages)  # messages, not rows
+            self.counters.add(result)
+        try:
+            self._publish(result)
+        except zenoh.ZError as exc:  # e.g. the session closing under us
+            log.error("publishing %d updates failed: %s", len(result.out.params), exc)
+        if result.holes:
+            now = time.monotonic()
+            for plant_id in result.holes:
+                self._repair_queue.setdefault(plant_id, now + self.fleet.reorder_window)
+            self._repair()
+
+    def _repair(self) -> None:
+        """Send the waiting repair fetches: ask the devices' sample caches directly for what
+        they hold of the plants whose reorder buffers began to hold samples behind a hole.
+
+        The advanced subscriber cannot always fill such a hole itself: after a restart, a
+        publisher's live sample that reaches it before that publisher's history makes its
+        per-publisher state start there, and the older history is then discarded as stale.
+        A plain query of the caches (`<key>/@adv/**`, the queryables of the devices'
+        advanced publishers) bypasses that state; its replies join the ingest queue like
+        any sample, the reorder buffer puts them in order, and what was applied already is
+        dropped as duplicates. The Fleet asks at most once per reorder window per plant; at
+        most `_REPAIRS_IN_FLIGHT` are outstanding, the others wait in `_repair_queue` (the
+        worker sends them as slots free up, until their hole's window is over). None is sent
+        while the ingest queue is more than half full: a fetch replays a whole cache, which
+        would only deepen an overload (those holes then become gaps, as before)."""
+        session = self._session
+        queue = self._repair_queue
+        if session is None:
+            queue.clear()
+            return
+        timeout = max(self.fleet.reorder_window, 0.1)
+        now = time.monotonic()
+        congested = len(self._queue) > self._capacity // 2
+        while queue:
+            plant_id, until = next(iter(queue.items()))
+            if until <= now:
+                del queue[plant_id]
+                self.counters.repairs_skipped += 1
+                continue
+            if congested or not self._repairs.acquire(blocking=False):
+                return
+            del queue[plant_id]
+            done = _Once(self._repairs.release)
+            try:
+                session.get(f"{keys.plant_key(plant_id, PlantTopic.SAMPLE)}/@adv/**",
+                            zenoh.handlers.Callback(self._on_repair_reply, done),
+                            target=zenoh.QueryTarget.ALL,
+                            consolidation=zenoh.ConsolidationMode.NONE,
+                            accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout)
+            except (zenoh.ZError, InvalidArgumentError) as exc:
+                done()
+                log.warning("repair fetch for %s failed: %s", plant_id, exc)
+                continue
+            self.counters.repairs += 1
+            log.debug("%s: a hole in its seq; fetching the device's cached samples", plant_id)
+
+    def _on_repair_reply(self, reply: zenoh.Reply) -> None:
+        """Zenoh's thread: a cached sample from a repair fetch joins the ingest queue."""
+        sample = reply.ok
+        if sample is not None:
+            self._on_sample(sample)
 
     def _publish(self, result: IngestResult) -> None:
         session = self._outbound
@@ -554,6 +711,37 @@ class WyndaService:
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:
         self._answer(query, keys.stats_key(self._zid), self.stats(), fmt)
+
+
+class _Once:
+    """Calls `action` the first time it is called (a query's end, or its failure)."""
+
+    def __init__(self, action: Callable[[], object]) -> None:
+        self._action: Callable[[], object] | None = action
+        self._lock = threading.Lock()
+
+    def __call__(self) -> None:
+        with self._lock:
+            action, self._action = self._action, None
+        if action is not None:
+            action()
+
+
+def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,
+                         callback: Callable[[zenoh.Sample], None]
+                         ) -> zenoh_ext.AdvancedSubscriber[None]:
+    """The sample subscriber: history on start and for late publishers (from the devices'
+    caches), recovery of missed samples through the publishers' heartbeats."""
+    history = zenoh_ext.HistoryConfig(
+        detect_late_publishers=True,
+        max_samples=settings.history_max_samples or None,
+        max_age=settings.history_max_age_s,
+    )
+    return zenoh_ext.declare_advanced_subscriber(
+        session, keys.plant_wildcard(PlantTopic.SAMPLE), callback, history=history,
+        recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        subscriber_detection=False,
+    )
 
 
 def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
