@@ -36,8 +36,9 @@ may still fill); once it is undeclared and the queue is drained, what is still h
 (holes counted as gaps) before the final checkpoint. Held samples are never persisted: a
 checkpoint records the last applied seq, and after a crash the caches replay the rest.
 
-Overflow policy of the ingest queue: when it holds `queue_size` messages, a newly arriving
-message is dropped and counted (``queue_dropped`` in ServiceStats); the plant's next sample
+Overflow policy of the ingest queue: when it holds `queue_size` messages, or their payloads
+add up to `queue_max_bytes`, a newly arriving message is dropped and counted
+(``queue_dropped`` in ServiceStats); the plant's next sample
 then shows a hole, which the repair fetch fills if the device's cache still holds the message
 (else it becomes a gap). The queue never blocks Zenoh's threads.
 """
@@ -181,6 +182,12 @@ class WyndaService:
         self._sources: dict[str, str] = {}  # source id -> plant id (filled only when needed)
         self.missed_by_plant: dict[str, int] = {}
         self._capacity = s.queue_size
+        # The byte budget bounds memory whatever the messages' sizes (queue_size × the 8 MiB
+        # payload limit would be terabytes); the lock keeps the two counters exact when Zenoh
+        # calls back from several threads (~0.1 µs a message).
+        self._byte_capacity = s.queue_max_bytes
+        self._queued_bytes = 0
+        self._queue_lock = threading.Lock()
         self._dropped = 0
         self._idle = False
         self._wake = threading.Event()
@@ -319,10 +326,14 @@ class WyndaService:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh's thread: enqueue, nothing else (a full queue drops and counts)."""
-        if len(self._queue) >= self._capacity:
-            self._dropped += 1
-            return
-        self._queue.append(sample)
+        size = len(sample.payload)
+        with self._queue_lock:
+            if len(self._queue) >= self._capacity or \
+                    self._queued_bytes + size > self._byte_capacity:
+                self._dropped += 1
+                return
+            self._queued_bytes += size
+            self._queue.append(sample)
         if self._idle:
             self._idle = False
             self._wake.set()
@@ -339,6 +350,7 @@ class WyndaService:
         append = messages.append
         head = len(_SAMPLE_HEAD)
         sources = self._sources if self._unattributed else None
+        drained = 0
         for _ in range(min(limit, len(self._queue))):
             sample = popleft()
             plant_id = str(sample.key_expr)[head:]
@@ -346,7 +358,11 @@ class WyndaService:
                 info = sample.source_info
                 if info is not None and info.source_id is not None:
                     sources[str(info.source_id)] = plant_id
-            append((plant_id, sample.payload.to_bytes(), str(sample.encoding)))
+            payload = sample.payload.to_bytes()
+            drained += len(payload)
+            append((plant_id, payload, str(sample.encoding)))
+        with self._queue_lock:
+            self._queued_bytes -= drained
         return messages
 
     def _note_misses(self) -> None:

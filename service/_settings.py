@@ -44,6 +44,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from schemas import limits
 from service._errors import ConfigError
 
 __all__ = [
@@ -124,6 +125,11 @@ class ServiceSettings(BaseSettings):
     )
     data_dir: Path = Field(Path("wynda-data"), description="directory of the SQLite store")
     queue_size: int = Field(200_000, ge=1, description="ingest queue capacity, in messages")
+    queue_max_bytes: int = Field(
+        256 * 2**20, ge=limits.MAX_PAYLOAD_BYTES,
+        description="ingest queue capacity, in payload bytes (at least one largest message); "
+        "whichever of the two limits is reached first drops new messages",
+    )
     batch_max: int = Field(8192, ge=1, description="max messages per worker micro-batch")
     batch_wait_ms: float = Field(
         2.0, gt=0, allow_inf_nan=False,

@@ -86,6 +86,7 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--zenoh-config", "zenoh_config", "FILE", Path),
     Flag("--data-dir", "data_dir", "DIR", Path),
     Flag("--queue-size", "queue_size", "N", int),
+    Flag("--queue-max-bytes", "queue_max_bytes", "B", int),
     Flag("--batch-max", "batch_max", "N", int),
     Flag("--batch-wait-ms", "batch_wait_ms", "MS", float),
     Flag("--snapshot-interval", "snapshot_interval_s", "S", float),

@@ -1,0 +1,71 @@
+"""The ingest queue's two bounds (messages and payload bytes), on the service's own enqueue and
+drain (no Zenoh session: the callback is driven with stand-in samples, which is exactly what
+Zenoh hands it). The live overload behaviour is exercised by tests/test_hostile.py and
+bench/soak.py; this pins the byte budget, which a flood of large messages would need minutes
+of real traffic to reach."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from schemas import limits
+from service import ServiceSettings, WyndaService
+
+
+@dataclass
+class _Payload:
+    data: bytes
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+@dataclass
+class _Sample:
+    key_expr: str
+    payload: _Payload
+    encoding: str = "application/msgpack"
+    source_info: None = None
+
+
+def _sample(plant: str, size: int) -> _Sample:
+    return _Sample(f"wynda/@v1/sample/{plant}", _Payload(b"x" * size))
+
+
+def _service(tmp_path: Path, **settings: int) -> WyndaService:
+    return WyndaService(ServiceSettings(data_dir=tmp_path, **settings))
+
+
+def test_byte_budget_drops_and_counts_what_does_not_fit(tmp_path: Path) -> None:
+    svc = _service(tmp_path, queue_size=1000, queue_max_bytes=limits.MAX_PAYLOAD_BYTES)
+    big = limits.MAX_PAYLOAD_BYTES // 4
+    for i in range(10):
+        svc._on_sample(_sample(f"p{i}", big))  # type: ignore[arg-type]
+    assert len(svc._queue) == 4  # 4 × ¼ of the budget fit, the other 6 are dropped
+    assert svc._dropped == 6
+    assert svc._queued_bytes == 4 * big
+    drained = svc._drain(2)
+    assert [plant for plant, _, _ in drained] == ["p0", "p1"]
+    assert svc._queued_bytes == 2 * big  # the drain gives the bytes back
+    svc._on_sample(_sample("late", big))  # type: ignore[arg-type]
+    assert len(svc._queue) == 3
+    assert svc._dropped == 6
+
+
+def test_message_bound_still_applies_to_small_messages(tmp_path: Path) -> None:
+    svc = _service(tmp_path, queue_size=5)
+    for i in range(8):
+        svc._on_sample(_sample(f"p{i}", 10))  # type: ignore[arg-type]
+    assert (len(svc._queue), svc._dropped, svc._queued_bytes) == (5, 3, 50)
+
+
+def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="queue_max_bytes"):
+        ServiceSettings(data_dir=tmp_path, queue_max_bytes=limits.MAX_PAYLOAD_BYTES - 1)
