@@ -118,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     repeats = args.repeats or (1 if args.tiny else 3 if args.quick else 7)
     steps = 30 if args.tiny else 300 if args.quick else 3000
-    plants = 100 if args.tiny else 1000 if args.quick else 10_000
+    # The target is stated at 10,000 plants (a fixed per-call cost weighs more in smaller
+    # fleets), so the quick run measures there too; the pywynda loop costs ~0.4 s a repeat.
+    plants = 100 if args.tiny else 10_000
 
     results = Results(
         "engine", "Engine: one observer and the bank against pywynda", command_line(),

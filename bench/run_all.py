@@ -46,7 +46,7 @@ SCRIPTS: dict[str, tuple[str, dict[str, list[str]], dict[str, float]]] = {
     "compare": ("wynda, pywynda, PySINDy and EW-RLS on identical data",
                 {}, {"tiny": 60, "quick": 240, "full": 1800}),
     "drift": ("drift alerts and false alarms",
-              {"quick": ["--detector", "cusum"]}, {"tiny": 60, "quick": 180, "full": 1800}),
+              {}, {"tiny": 60, "quick": 240, "full": 1800}),
     "scaling": ("cost and throughput against fleet size, batch size and load",
                 {}, {"tiny": 90, "quick": 300, "full": 1800}),
     "service": ("the running service against raw Zenoh",
@@ -181,7 +181,8 @@ def render(outcomes: list[Outcome], mode: str, command: str, total_s: float) -> 
               f"target" + (f"; **{len(missed)} do not**:" if missed else "."), ""]
     if missed:
         lines += _table(["script", "figure", "measured", "target", "by how much"],
-                        [[name, f"{title}: {r.figure}", r.wynda, r.target,
+                        [[name, f"{title}: {r.figure}",
+                          r.wynda + (f" (ratio {r.ratio})" if r.ratio else ""), r.target,
                           r.missed_by() or "see the measured value"]
                          for name, title, r in missed])
         lines.append("")

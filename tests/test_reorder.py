@@ -604,3 +604,39 @@ def test_the_worker_expires_holes_and_a_stop_waits_out_the_window(tmp_path: Path
     finally:
         again.stop()
     assert (model.last_seq, model.samples_applied, model.gaps) == (9, 6, 4)
+
+
+def test_overload_switches_reordering_off_and_calm_switches_it_back(tmp_path: Path) -> None:
+    """While the ingest queue drops messages the service applies holes as gaps at once (the
+    held samples are flushed), and reorders again once it has not dropped for a window."""
+    spec = psi_spec()
+    s = device_stream("load", seed=21, n_samples=12)
+    svc = WyndaService(ServiceSettings(data_dir=tmp_path, reorder_window_ms=WINDOW * 1000))
+    fleet = svc.fleet
+    assert fleet.register("load", spec).created
+    fleet.ingest([s.sample(k) for k in range(5)], now=0.0)
+    fleet.ingest([s.sample(7)], now=0.5)  # 5 and 6 missing: 7 is held
+    assert fleet.held("load") == 1
+    svc._reorder_under_load(WINDOW, now=1.0)  # nothing dropped: no change
+    assert (fleet.reorder_window, fleet.held("load")) == (WINDOW, 1)
+
+    svc._dropped += 3  # the queue overflowed
+    svc._reorder_under_load(WINDOW, now=1.1)
+    assert fleet.reorder_window == 0.0
+    assert nothing_held(fleet)  # 7 applied, 5 and 6 counted as a gap
+    model = fleet.model("load")
+    assert (model.last_seq, model.gaps) == (7, 2)
+    assert svc.counters.gaps == 2
+    jumped = fleet.ingest([s.sample(10)], now=1.2)  # a new hole: applied at once
+    assert (jumped.applied, jumped.gaps) == (1, 2)
+
+    svc._reorder_under_load(WINDOW, now=1.1 + WINDOW / 2)  # calm, but not for a window yet
+    assert fleet.reorder_window == 0.0
+    svc._queue.append(object())  # calm for a window, but the queue has not drained
+    svc._reorder_under_load(WINDOW, now=1.1 + WINDOW)
+    assert fleet.reorder_window == 0.0
+    svc._queue.clear()
+    svc._reorder_under_load(WINDOW, now=1.1 + WINDOW)
+    assert fleet.reorder_window == WINDOW
+    fleet.ingest([s.sample(11)], now=4.0)
+    assert fleet.model("load").last_seq == 11
