@@ -4,9 +4,13 @@ requests and polling, all bounded in time. Traffic stays on 127.0.0.1; scouting 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -20,6 +24,42 @@ T = TypeVar("T")
 M = TypeVar("M", bound=Message)
 
 TIMEOUT = 20.0  # seconds any single wait may take before the test fails
+STOP_TIMEOUT = 30.0  # seconds a child process may take to stop before it is killed
+
+
+class ChildProcess:
+    """A child process with its output appended to a log file, stopped by its PID: a wait
+    or a signal gives it STOP_TIMEOUT, then SIGKILL. WYNDA_* variables of the developer's
+    shell are not passed on."""
+
+    def __init__(self, args: list[str], log: Path) -> None:
+        self.log = log
+        self._log_file = log.open("ab")
+        env = {k: v for k, v in os.environ.items() if not k.startswith("WYNDA_")}
+        self.proc = subprocess.Popen(args, stdout=self._log_file, stderr=subprocess.STDOUT,
+                                     env=env)
+
+    def signal(self, sig: int) -> int:
+        """Send `sig` (if it still runs) and wait for the exit status."""
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+        return self.wait()
+
+    def wait(self) -> int:
+        try:
+            return self.proc.wait(timeout=STOP_TIMEOUT)
+        finally:
+            self.kill()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=STOP_TIMEOUT)
+        if not self._log_file.closed:
+            self._log_file.close()
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
 
 
 def free_port() -> int:

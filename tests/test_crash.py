@@ -14,9 +14,7 @@ no gap and nothing applied twice. Every process is stopped by its PID; traffic s
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -24,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _live import free_port, offline_observer, relative_error, wait_for_listener, wait_until
+from _live import ChildProcess as Child
+from _live import (
+    free_port,
+    offline_observer,
+    relative_error,
+    wait_for_listener,
+    wait_until,
+)
 
 from client import WyndaClient
 from schemas.messages import ModelSnapshot, PlantSpec
@@ -36,36 +41,7 @@ ROUNDS = SAMPLES // BATCH
 CACHE = 2 * ROUNDS  # messages each device publisher keeps: more than the whole stream
 ROUND_S = 0.05  # pacing: the stream lasts ROUNDS × ROUND_S ≈ 10 s
 KILLS = 3
-STOP_TIMEOUT = 30.0
 SEED = 20240611
-
-
-class Child:
-    """A child process with its output in a log file, stopped by its PID."""
-
-    def __init__(self, args: list[str], log: Path) -> None:
-        self.log = log
-        self._file = log.open("ab")
-        env = {k: v for k, v in os.environ.items() if not k.startswith("WYNDA_")}
-        self.proc = subprocess.Popen(args, stdout=self._file, stderr=subprocess.STDOUT, env=env)
-
-    def signal(self, sig: int) -> int:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, sig)
-        try:
-            return self.proc.wait(timeout=STOP_TIMEOUT)
-        finally:
-            self.kill()
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=STOP_TIMEOUT)
-        if not self._file.closed:
-            self._file.close()
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
 
 
 @pytest.fixture

@@ -4,9 +4,7 @@ is stopped by its PID."""
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 from _live import (
+    ChildProcess,
     client_config,
     free_port,
     model,
@@ -30,40 +29,16 @@ from client.systems import get_system
 from schemas import codec, keys
 from schemas.messages import ModelSnapshot, PlantSpec, Sample, SampleBatch, ServiceStats
 
-STOP_TIMEOUT = 30.0
 
-
-class ServeProcess:
+class ServeProcess(ChildProcess):
     """``python -m wynda serve`` on a loopback endpoint and a data directory."""
 
     def __init__(self, endpoint: str, data_dir: Path, log: Path) -> None:
-        self.log = log
-        self._log_file = log.open("ab")
-        env = {k: v for k, v in os.environ.items() if not k.startswith("WYNDA_")}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "wynda", "serve", "--listen", endpoint, "--data-dir",
-             str(data_dir), "--log-level", "INFO"],
-            stdout=self._log_file, stderr=subprocess.STDOUT, env=env,
-        )
+        super().__init__([sys.executable, "-m", "wynda", "serve", "--listen", endpoint,
+                          "--data-dir", str(data_dir), "--log-level", "INFO"], log)
 
     def terminate(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        return self.wait()
-
-    def wait(self) -> int:
-        try:
-            return self.proc.wait(timeout=STOP_TIMEOUT)
-        finally:
-            self.kill()
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=STOP_TIMEOUT)
-        self._log_file.close()
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
+        return self.signal(signal.SIGTERM)
 
 
 @pytest.fixture
