@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import gc
 import json
 import logging
 import queue
@@ -844,6 +845,26 @@ def _warm_up() -> None:
     bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
 
 
+def _freeze_long_lived(frozen: int, plants: int = 0) -> int:
+    """Move what the fleet holds out of the garbage collector's sight once it has grown.
+
+    A full (generation 2) collection walks every tracked object: ≈ 37 ms for a fleet of 10⁴
+    plants (measured), and the allocations of ordinary ingest trigger one every few seconds:
+    a stall of the worker that lands in the latency tail. (In `bench/service.py` on two
+    cores shared with the devices, the tail is dominated by CPU contention, and the effect
+    could not be told apart from run-to-run noise.) After a
+    collection, `gc.freeze` parks the survivors in the permanent generation, which
+    collections skip; a plant removed later is still freed by reference counting (a plant
+    and its registry hold no cycle once it is unregistered). Returns the plant count frozen
+    at; freezes again when the fleet has grown by 5 % (at least 100 plants) since.
+    """
+    if frozen >= 0 and plants < frozen + max(100, frozen // 20):
+        return frozen
+    gc.collect()
+    gc.freeze()
+    return plants
+
+
 def serve(settings: ServiceSettings) -> int:
     """Run a service until SIGINT or SIGTERM; 0 on a clean stop, 1 if it cannot start or a
     thread of it died."""
@@ -864,12 +885,14 @@ def serve(settings: ServiceSettings) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0
+    frozen = _freeze_long_lived(-1, len(service.fleet))
     try:
         while not stop.wait(0.5):
             if not service.running:
                 log.error("a service thread died: stopping")
                 code = 1
                 break
+            frozen = _freeze_long_lived(frozen, len(service.fleet))
     finally:
         service.stop()
         for sig, handler in previous.items():
