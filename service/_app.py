@@ -38,9 +38,9 @@ checkpoint records the last applied seq, and after a crash the caches replay the
 
 Overflow policy of the ingest queue: when it holds `queue_size` messages, or their payloads
 add up to `queue_max_bytes`, a newly arriving message is dropped and counted
-(``queue_dropped`` in ServiceStats); the plant's next sample
-then shows a hole, which the repair fetch fills if the device's cache still holds the message
-(else it becomes a gap). The queue never blocks Zenoh's threads.
+(``queue_dropped`` in ServiceStats). While it overflows, reordering is off: the holes the drops
+leave count as gaps at once, with the plant's next sample (see `_reorder_under_load`). The
+queue never blocks Zenoh's threads.
 """
 
 from __future__ import annotations
@@ -405,7 +405,8 @@ class WyndaService:
             self._calm_since = now
             if fleet.reorder_window > 0.0:
                 log.warning("ingest queue overflowing: reordering off (holes count as gaps at "
-                            "once) until the queue has not overflowed for %.1f s", window)
+                            "once) until the queue has drained and not overflowed for %.1f s",
+                            window)
                 if fleet.holding:
                     self._run_fleet(functools.partial(fleet.expire, now, everything=True),
                                     "the overload reorder flush", 0)
@@ -845,7 +846,7 @@ def _warm_up() -> None:
     bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
 
 
-def _freeze_long_lived(frozen: int, plants: int = 0) -> int:
+def _freeze_long_lived(frozen: int, plants: int) -> int:
     """Move what the fleet holds out of the garbage collector's sight once it has grown.
 
     A full (generation 2) collection walks every tracked object: ≈ 37 ms for a fleet of 10⁴
