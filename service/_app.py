@@ -174,7 +174,7 @@ class WyndaService:
         self._repair_queue: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.counters = _Counters()
         self._lock = threading.Lock()
-        self._queue: collections.deque[Any] = collections.deque()
+        self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
         # Miss notifications of the advanced subscriber: (source id, messages), appended by
         # Zenoh's thread, handled by the worker. While some are unattributed the worker notes
         # which publisher (source id) each sample comes from, to name the plant.
@@ -183,6 +183,7 @@ class WyndaService:
         self._sources: dict[str, str] = {}  # source id -> plant id (filled only when needed)
         self.missed_by_plant: dict[str, int] = {}
         self._capacity = s.queue_size
+        self._inbox_size = s.inbox_size
         # The byte budget bounds memory whatever the messages' sizes (queue_size × the 8 MiB
         # payload limit would be terabytes); the lock keeps the two counters exact when Zenoh
         # calls back from several threads (~0.1 µs a message).
@@ -192,6 +193,15 @@ class WyndaService:
         self._dropped = 0
         self._dropped_seen = 0  # the worker's last look at _dropped (see _reorder_under_load)
         self._calm_since = 0.0
+        # Zenoh's receive threads put samples into `_inbox` (a bounded Rust channel: no GIL,
+        # no Python per message); the worker moves them into `_queue` in bulk. A Python
+        # callback instead (zenoh-python runs it on a thread of its own) takes the GIL for
+        # every message, and the hand-offs between that thread and the worker cost more
+        # than the sample itself: measured 14–17 µs of CPU per single sample (2,000 plants),
+        # where the worker's own share is ≈ 2 µs.
+        self._inbox: Any = None
+        self._pull_lock = threading.Lock()  # the worker's bulk pull or the doorbell's recv
+        self._worker_idle = threading.Event()  # the worker sleeps: the doorbell may ring
         self._idle = False
         self._wake = threading.Event()
         self._stopping = threading.Event()
@@ -243,7 +253,9 @@ class WyndaService:
         try:
             self._zid = str(session.info.zid())
             self._started = time.monotonic()
-            subscriber = _advanced_subscriber(session, s, self._on_sample)
+            subscriber = _advanced_subscriber(
+                session, s, zenoh.handlers.FifoChannel(s.inbox_size))
+            self._inbox = subscriber.handler
             self._declared = [
                 subscriber,
                 subscriber.sample_miss_listener(self._on_miss),
@@ -267,6 +279,7 @@ class WyndaService:
         self._threads = [
             threading.Thread(target=self._work, name="wynda-worker", daemon=True),
             threading.Thread(target=self._write, name="wynda-writer", daemon=True),
+            threading.Thread(target=self._doorbell, name="wynda-doorbell", daemon=True),
         ]
         for thread in self._threads:
             thread.start()
@@ -303,8 +316,10 @@ class WyndaService:
             entity.undeclare()
         self._stopping.set()
         self._wake.set()
-        worker, writer = self._threads
+        self._worker_idle.set()  # (the doorbell sees the stop)
+        worker, writer, doorbell = self._threads
         worker.join()
+        doorbell.join()
         with self._lock:
             final = self.fleet.checkpoint()
         self._writes.put(final)
@@ -327,18 +342,70 @@ class WyndaService:
 
     # --- ingest -----------------------------------------------------------------------------
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: enqueue, nothing else (a full queue drops and counts)."""
-        size = len(sample.payload)
+    def _enqueue(self, sample: zenoh.Sample) -> None:
+        """Into the ingest queue as (plant id, payload, encoding), or dropped and counted when
+        either bound is reached (what is dropped is not copied out of Zenoh's buffer)."""
+        payload = sample.payload
+        size = len(payload)
         with self._queue_lock:
             if len(self._queue) >= self._capacity or \
                     self._queued_bytes + size > self._byte_capacity:
                 self._dropped += 1
                 return
             self._queued_bytes += size
-            self._queue.append(sample)
+        plant_id = str(sample.key_expr)[len(_SAMPLE_HEAD):]
+        if self._unattributed:  # which publisher speaks for which plant, to name a miss
+            info = sample.source_info
+            if info is not None and info.source_id is not None:
+                self._sources[str(info.source_id)] = plant_id
+        self._queue.append((plant_id, payload.to_bytes(), str(sample.encoding)))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread (a repair fetch's reply): enqueue and wake the worker."""
+        self._enqueue(sample)
         if self._idle:
             self._idle = False
+            self._wake.set()
+
+    def _pull(self, *, wait: float = 0.0) -> None:
+        """Worker: move everything the inbox holds into the ingest queue.
+
+        A few hundred ns a message (no GIL hand-off), so the inbox is emptied far faster than
+        Zenoh fills it, and the queue's drop policy is what an overload meets. When the
+        doorbell is inside its blocking receive (the worker was idle), this returns at once:
+        the doorbell enqueues what it receives first, which keeps arrival order."""
+        if not self._pull_lock.acquire(timeout=wait) if wait else \
+                not self._pull_lock.acquire(blocking=False):
+            return
+        try:
+            try_recv, enqueue = self._inbox.try_recv, self._enqueue
+            for _ in range(self._inbox_size):
+                try:
+                    sample = try_recv()
+                except zenoh.ZError:  # undeclared (stopping) and empty
+                    return
+                if sample is None:
+                    return
+                enqueue(sample)
+        finally:
+            self._pull_lock.release()
+
+    def _doorbell(self) -> None:
+        """Doorbell thread: while the worker sleeps, block on the inbox and wake the worker
+        with the first sample that arrives. One GIL hand-off per idle-to-busy transition
+        instead of one per message; under load the worker never sleeps and this never runs."""
+        inbox = self._inbox
+        while not self._stopping.is_set():
+            self._worker_idle.wait()
+            if self._stopping.is_set():
+                return
+            with self._pull_lock:
+                try:
+                    sample = inbox.recv()
+                except zenoh.ZError:  # the subscriber is undeclared: the service stops
+                    return
+                self._enqueue(sample)
+            self._worker_idle.clear()
             self._wake.set()
 
     def _on_miss(self, miss: zenoh_ext.Miss) -> None:
@@ -348,22 +415,10 @@ class WyndaService:
         self._wake.set()
 
     def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
+        """Take up to `limit` queued messages, oldest first."""
         popleft = self._queue.popleft
-        messages: list[tuple[str, bytes, str]] = []
-        append = messages.append
-        head = len(_SAMPLE_HEAD)
-        sources = self._sources if self._unattributed else None
-        drained = 0
-        for _ in range(min(limit, len(self._queue))):
-            sample = popleft()
-            plant_id = str(sample.key_expr)[head:]
-            if sources is not None:
-                info = sample.source_info
-                if info is not None and info.source_id is not None:
-                    sources[str(info.source_id)] = plant_id
-            payload = sample.payload.to_bytes()
-            drained += len(payload)
-            append((plant_id, payload, str(sample.encoding)))
+        messages = [popleft() for _ in range(min(limit, len(self._queue)))]
+        drained = sum(len(payload) for _, payload, _ in messages)
         with self._queue_lock:
             self._queued_bytes -= drained
         return messages
@@ -427,14 +482,22 @@ class WyndaService:
         log_due = time.monotonic() + s.stats_interval_s
         last_log = (time.monotonic(), 0, 0)
         while True:
+            self._pull()
             if not self._queue:
                 if self._stopping.is_set():
-                    break
-                self._idle = True
-                if not self._queue:
-                    self._wake.wait(wait)
-                self._wake.clear()
-                self._idle = False
+                    self._pull(wait=1.0)  # what the inbox still holds (the doorbell quits)
+                    if not self._queue:
+                        break
+                else:
+                    self._idle = True
+                    self._worker_idle.set()
+                    self._pull()  # (what arrived before the doorbell could listen)
+                    if not self._queue:
+                        self._wake.wait(wait)
+                    self._wake.clear()
+                    self._worker_idle.clear()
+                    self._idle = False
+                    self._pull()
             messages = self._drain(s.batch_max)
             if self._misses or self._unattributed:
                 self._note_misses()
@@ -779,8 +842,8 @@ class _Once:
 
 
 def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,
-                         callback: Callable[[zenoh.Sample], None]
-                         ) -> zenoh_ext.AdvancedSubscriber[None]:
+                         inbox: zenoh.handlers.FifoChannel[zenoh.Sample]
+                         ) -> zenoh_ext.AdvancedSubscriber[zenoh.handlers.Handler[zenoh.Sample]]:
     """The sample subscriber: history on start and for late publishers (from the devices'
     caches), recovery of missed samples through the publishers' heartbeats."""
     history = zenoh_ext.HistoryConfig(
@@ -789,7 +852,7 @@ def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,
         max_age=settings.history_max_age_s,
     )
     return zenoh_ext.declare_advanced_subscriber(
-        session, keys.plant_wildcard(PlantTopic.SAMPLE), callback, history=history,
+        session, keys.plant_wildcard(PlantTopic.SAMPLE), inbox, history=history,
         recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
         subscriber_detection=False,
     )

@@ -130,6 +130,11 @@ class ServiceSettings(BaseSettings):
         description="ingest queue capacity, in payload bytes (at least one largest message); "
         "whichever of the two limits is reached first drops new messages",
     )
+    inbox_size: int = Field(
+        16_384, ge=1,
+        description="Zenoh's receive channel, in messages: what arrives while the worker is on "
+        "one micro-batch waits there (a full channel makes Zenoh wait, not drop)",
+    )
     batch_max: int = Field(8192, ge=1, description="max messages per worker micro-batch")
     batch_wait_ms: float = Field(
         2.0, gt=0, allow_inf_nan=False,

@@ -632,7 +632,7 @@ def test_overload_switches_reordering_off_and_calm_switches_it_back(tmp_path: Pa
 
     svc._reorder_under_load(WINDOW, now=1.1 + WINDOW / 2)  # calm, but not for a window yet
     assert fleet.reorder_window == 0.0
-    svc._queue.append(object())  # calm for a window, but the queue has not drained
+    svc._queue.append(("p", b"", "application/msgpack"))  # calm for a window, not drained
     svc._reorder_under_load(WINDOW, now=1.1 + WINDOW)
     assert fleet.reorder_window == 0.0
     svc._queue.clear()

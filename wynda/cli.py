@@ -85,6 +85,7 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--connect", "connect", "EP", repeat=True),
     Flag("--zenoh-config", "zenoh_config", "FILE", Path),
     Flag("--data-dir", "data_dir", "DIR", Path),
+    Flag("--inbox-size", "inbox_size", "N", int),
     Flag("--queue-size", "queue_size", "N", int),
     Flag("--queue-max-bytes", "queue_max_bytes", "B", int),
     Flag("--batch-max", "batch_max", "N", int),
