@@ -15,14 +15,12 @@ with ``bench/soak.py`` and ``bench/scaling.py`` (registration, the timed ingest,
 latency phase, the report table and its JSON form) is in ``_service_procs.py``.
 
 Device modes. The target scenario has the devices use *declared* publishers (one per plant
-key, BLOCK). With zenoh 1.10, while clients hold thousands of declared publishers, the router
-routes a message on a key nobody declared in time proportional to the number of plants (≈ 3 ms
-per message at 10,000): the service's ParamUpdates travel that way, so in this mode they are
-delivered far slower than published (and, sent with DROP, mostly dropped). The ingest, latency
-and batch measurements are therefore also run with devices that call ``session.put`` (BLOCK)
-without declaring publishers, which separates the service's own capacity from this Zenoh cost.
-Each mode has its own raw baseline with the same publisher program. The session.put mode runs
-first; the declared mode runs last, with smaller N.
+key, BLOCK). The ingest, latency and batch measurements are also run with devices that call
+``session.put`` (BLOCK) without declaring publishers: a router holding thousands of declared
+publishers routes other keys more slowly (with plant-first keys this had cost ≈ 2–3 ms per
+ParamUpdate at 10⁴ plants; the topic-first key space brought it to ≈ 30 µs), and the second
+mode keeps that cost apart from the service's own. Each mode has its own raw baseline with the
+same publisher program and the same N, runs and batches. The session.put mode runs first.
 
 What is measured, per device mode:
 
@@ -32,8 +30,8 @@ What is measured, per device mode:
    of (2). Rate = (N - 1) / (last - first arrival), stamped in the subscriber.
 2. Service ingest of single Samples over the registered (2, 6) plants (Ψ sent by the device):
    N canonical Sample payloads, pre-encoded before timing, seq increasing per plant,
-   round-robin. This process polls ``samples_applied`` at a fixed cadence (20 ms; 100 ms with
-   declared publishers, whose queries cost the router more) and fits the steady slope: a
+   round-robin. This process polls ``samples_applied`` at a fixed cadence (20 ms) and fits
+   the steady slope: a
    least-squares line through the first poll of each new counter value between 10 % and 90 %
    of N (the counter moves in micro-batch steps). With fewer than 4 such points it uses the
    end-to-end rate N / (t_all_applied - t_first_sent), which is printed in any case.
@@ -66,9 +64,8 @@ Independent of the mode (measured with no device connected):
 Registration (gets on ``…/register``, 32 in flight, before any device connects) is timed for
 information, and the service's log is scanned for warnings and errors.
 
-Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 20,000 single samples, 3 / 1 runs
-with session.put devices and one run of N/2 with declared publishers; batches: 1,000 plants x
-20 / 4 batches x 100 samples, 2 / 1 runs (declared: 2 batches per plant, one run); latency
+Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 100,000 single samples, 3 / 1
+runs per device mode; batches: 1,000 plants x 20 / 4 batches x 100 samples, 2 / 1 runs; latency
 phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs. ``--tiny``
 (100 plants, N = 500, 20 plants x 1 batch, 0.5 s latency phases, 1 run each; ~15 s) only proves
 that every process starts, measures and stops: its figures are far from the targets' scenario
@@ -419,10 +416,9 @@ class Bench:
         declared.declare_s = float(ready["declare_s"])
         print(f"declared {P:,} publishers on the service in {declared.declare_s:.1f} s",
               flush=True)
-        per_plant_d = max(1, args.n_declared // P)
-        self.single(svc, pub, declared, 1, per_plant_d, 0.1)
+        self.single(svc, pub, declared, args.repeats, self.per_plant, 0.02)
         self.latency(svc, pub, params, declared)
-        self.batches(svc, pub, declared, 1, args.batches_declared, 0.1)
+        self.batches(svc, pub, declared, max(1, args.repeats - 1), args.batches, 0.02)
         pub.stop()
         params.stop()
 
@@ -470,7 +466,7 @@ class Bench:
             f"(min-max) of {args.repeats} run(s) of {self.n_single:,} samples (the steady slope "
             f"of samples_applied, end-to-end when too few polls: the row says which), batches "
             f"of {max(1, args.repeats - 1)} run(s) (end-to-end), "
-            f"declared publishers 1 run each; latency is one paced phase of "
+            f"per device mode; latency is one paced phase of "
             f"{args.latency_s:g} s at half the single rate; model get p50 of "
             f"{args.blocks} x 50 alternating gets per side.")
         if mode == "tiny":
@@ -488,12 +484,10 @@ def main() -> int:
     args.plants = args.plants or (100 if tiny else 2_000 if quick else 10_000)
     if args.plants < 2:
         parser.error("--plants must be >= 2")
-    args.n = 500 if tiny else 20_000 if quick else 200_000
-    args.n_declared = args.n // 2  # every plant's 10th sample is due: 1 ParamUpdate per plant
+    args.n = 500 if tiny else 100_000 if quick else 200_000
     args.repeats = 1 if quick or tiny else 3
     args.batch_plants = min(20 if tiny else 1_000, args.plants)
     args.batches = 1 if tiny else 4 if quick else 20
-    args.batches_declared = 1 if tiny else 2
     args.latency_s = 0.5 if tiny else 3.0 if quick else 10.0
     args.warmup = 5 if tiny else 20 if quick else 50
     args.blocks = 2 if quick or tiny else 6

@@ -414,11 +414,25 @@ class WyndaService:
         self._misses.append((str(miss.source), int(miss.nb)))
         self._wake.set()
 
-    def _drain(self, limit: int) -> list[tuple[str, bytes, str]]:
-        """Take up to `limit` queued messages, oldest first."""
-        popleft = self._queue.popleft
-        messages = [popleft() for _ in range(min(limit, len(self._queue)))]
-        drained = sum(len(payload) for _, payload, _ in messages)
+    def _drain(self, limit: int, byte_limit: int) -> list[tuple[str, bytes, str]]:
+        """Take queued messages, oldest first: up to `limit` of them, and no more once their
+        payloads reach `byte_limit` (at least one message).
+
+        The byte bound keeps a micro-batch's arrays small: the bank's outputs alone take
+        ≈ 750 B per (2, 6) sample, so 8,192 SampleBatches of 100 would need ≈ 600 MB of fresh
+        temporaries. Measured in process (1,000 plants, batches of 100): 2.6 µs a sample with
+        8,192-message micro-batches, 1.2–1.4 µs with ≤ 1 MiB ones (page faults and cache)."""
+        queue = self._queue
+        popleft = queue.popleft
+        messages: list[tuple[str, bytes, str]] = []
+        append = messages.append
+        drained = 0
+        for _ in range(min(limit, len(queue))):
+            message = popleft()
+            append(message)
+            drained += len(message[1])
+            if drained >= byte_limit:
+                break
         with self._queue_lock:
             self._queued_bytes -= drained
         return messages
@@ -498,7 +512,7 @@ class WyndaService:
                     self._worker_idle.clear()
                     self._idle = False
                     self._pull()
-            messages = self._drain(s.batch_max)
+            messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
                 self._note_misses()
             now = time.monotonic()

@@ -136,6 +136,11 @@ class ServiceSettings(BaseSettings):
         "one micro-batch waits there (a full channel makes Zenoh wait, not drop)",
     )
     batch_max: int = Field(8192, ge=1, description="max messages per worker micro-batch")
+    batch_max_bytes: int = Field(
+        2**20, ge=1,
+        description="a worker micro-batch takes no more messages once their payloads reach "
+        "this many bytes (≈ 8,000 (2, 6) samples with Ψ: keeps its arrays in cache)",
+    )
     batch_wait_ms: float = Field(
         2.0, gt=0, allow_inf_nan=False,
         description="longest the idle worker sleeps between queue checks, ms (an arriving "

@@ -51,7 +51,7 @@ def test_byte_budget_drops_and_counts_what_does_not_fit(tmp_path: Path) -> None:
     assert len(svc._queue) == 4  # 4 × ¼ of the budget fit, the other 6 are dropped
     assert svc._dropped == 6
     assert svc._queued_bytes == 4 * big
-    drained = svc._drain(2)
+    drained = svc._drain(2, 2**40)
     assert [plant for plant, _, _ in drained] == ["p0", "p1"]
     assert svc._queued_bytes == 2 * big  # the drain gives the bytes back
     svc._on_sample(_sample("late", big))  # type: ignore[arg-type]
@@ -64,6 +64,16 @@ def test_message_bound_still_applies_to_small_messages(tmp_path: Path) -> None:
     for i in range(8):
         svc._on_sample(_sample(f"p{i}", 10))  # type: ignore[arg-type]
     assert (len(svc._queue), svc._dropped, svc._queued_bytes) == (5, 3, 50)
+
+
+def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path) -> None:
+    svc = _service(tmp_path)
+    for i in range(6):
+        svc._on_sample(_sample(f"p{i}", 10))  # type: ignore[arg-type]
+    assert [plant for plant, _, _ in svc._drain(100, 25)] == ["p0", "p1", "p2"]  # 30 >= 25
+    assert [plant for plant, _, _ in svc._drain(100, 1)] == ["p3"]  # at least one message
+    assert [plant for plant, _, _ in svc._drain(1, 2**40)] == ["p4"]  # the count limit too
+    assert (len(svc._queue), svc._queued_bytes) == (1, 10)
 
 
 def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> None:

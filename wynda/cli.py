@@ -89,6 +89,7 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--queue-size", "queue_size", "N", int),
     Flag("--queue-max-bytes", "queue_max_bytes", "B", int),
     Flag("--batch-max", "batch_max", "N", int),
+    Flag("--batch-max-bytes", "batch_max_bytes", "B", int),
     Flag("--batch-wait-ms", "batch_wait_ms", "MS", float),
     Flag("--snapshot-interval", "snapshot_interval_s", "S", float),
     Flag("--error-reports-per-s", "error_reports_per_s", "R", float),
