@@ -226,12 +226,15 @@ class ServiceProcess:
             time.sleep(POLL_S)
 
     def settle(self, timeout: float) -> bool:
-        """Wait until the ingest queue is empty and samples_applied stands still."""
+        """Wait until the ingest queue is empty, no sample is held behind a hole (it is
+        applied or counted as a gap when its reorder window ends) and samples_applied stands
+        still."""
         deadline = time.monotonic() + timeout
         previous = -1
         while time.monotonic() < deadline:
             st = self.stats()
-            if st.queue_depth == 0 and st.samples_applied == previous:
+            if st.queue_depth == 0 and st.samples_held == 0 and \
+                    st.samples_applied == previous:
                 return True
             previous = st.samples_applied
             time.sleep(0.1)

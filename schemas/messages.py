@@ -537,6 +537,7 @@ class ServiceStats(Message):
     params_published: Seq
     alerts_published: Seq
     errors_published: Seq
+    samples_held: Seq  # behind a hole in a reorder buffer: neither applied nor a gap yet
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

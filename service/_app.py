@@ -421,7 +421,10 @@ class WyndaService:
         The byte bound keeps a micro-batch's arrays small: the bank's outputs alone take
         ≈ 750 B per (2, 6) sample, so 8,192 SampleBatches of 100 would need ≈ 600 MB of fresh
         temporaries. Measured in process (1,000 plants, batches of 100): 2.6 µs a sample with
-        8,192-message micro-batches, 1.2–1.4 µs with ≤ 1 MiB ones (page faults and cache)."""
+        8,192-message micro-batches, 1.2–1.4 µs with 0.5–4 MiB ones (page faults and cache).
+        Not smaller by default: under overload, short micro-batches make the worker pull (and
+        drop) more often, which un-throttles the devices and leaves it less CPU (soak phase 2:
+        1 MiB 96–152k samples/s applied, 4 MiB 174k, unbounded 211k)."""
         queue = self._queue
         popleft = queue.popleft
         messages: list[tuple[str, bytes, str]] = []
@@ -826,7 +829,7 @@ class WyndaService:
         """The service's counters now."""
         c = self.counters
         with self._lock:
-            plants = len(self.fleet)
+            plants, held = len(self.fleet), self.fleet.held_samples
         return ServiceStats(
             zid=self._zid or "0", uptime_s=max(0.0, time.monotonic() - self._started),
             plants=plants, samples_received=c.received + self._dropped,
@@ -834,7 +837,7 @@ class WyndaService:
             gaps=c.gaps, unrecovered=c.gaps, queue_depth=len(self._queue),
             queue_capacity=self._capacity, queue_dropped=self._dropped,
             params_published=c.params, alerts_published=c.alerts,
-            errors_published=c.errors,
+            errors_published=c.errors, samples_held=held,
         )
 
     def _stats(self, query: zenoh.Query, fmt: Format) -> None:

@@ -137,9 +137,9 @@ class ServiceSettings(BaseSettings):
     )
     batch_max: int = Field(8192, ge=1, description="max messages per worker micro-batch")
     batch_max_bytes: int = Field(
-        2**20, ge=1,
+        4 * 2**20, ge=1,
         description="a worker micro-batch takes no more messages once their payloads reach "
-        "this many bytes (≈ 8,000 (2, 6) samples with Ψ: keeps its arrays in cache)",
+        "this many bytes (≈ 33,000 (2, 6) samples with Ψ: bounds its arrays)",
     )
     batch_wait_ms: float = Field(
         2.0, gt=0, allow_inf_nan=False,

@@ -142,7 +142,8 @@ def message_seeds() -> list[Message]:
         ServiceStats(zid="a1b2", uptime_s=3.5, plants=1, samples_received=10,
                      samples_applied=9, samples_rejected=1, duplicates=0, gaps=0,
                      unrecovered=0, queue_depth=3, queue_capacity=64, queue_dropped=0,
-                     params_published=1, alerts_published=0, errors_published=1),
+                     params_published=1, alerts_published=0, errors_published=1,
+                     samples_held=0),
     ]
 
 

@@ -124,7 +124,7 @@ INSTANCES: list[Message] = [
         zid="a1b2c3", uptime_s=3600.5, plants=1000, samples_received=10, samples_applied=9,
         samples_rejected=1, duplicates=0, gaps=0, unrecovered=0, queue_depth=3,
         queue_capacity=65536, queue_dropped=0, params_published=1, alerts_published=0,
-        errors_published=1,
+        errors_published=1, samples_held=2,
     ),
 ]
 

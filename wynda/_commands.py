@@ -379,7 +379,7 @@ def _add_stats(commands: Subparsers) -> None:
 
 _STATS_FIELDS = ("plants", "samples_received", "samples_applied", "samples_rejected",
                  "duplicates", "gaps", "queue_depth", "queue_capacity", "queue_dropped",
-                 "params_published", "alerts_published", "errors_published")
+                 "samples_held", "params_published", "alerts_published", "errors_published")
 
 
 def _cmd_stats(args: argparse.Namespace) -> int:
