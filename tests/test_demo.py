@@ -19,7 +19,9 @@ ACCURATE = ("lorenz", "lotka_volterra", "van_der_pol", "maglev")  # within 1 % (
 
 def run_demo(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
     process = subprocess.Popen(
-        [sys.executable, "-m", "wynda", "demo", "--duration", "4", "--out",
+        # 5 s: the drift comes at 2.5 s and its "cleared" 1.2-1.5 s later, at a moment that
+        # depends on how the samples fell into micro-batches (seen up to 4.01 s).
+        [sys.executable, "-m", "wynda", "demo", "--duration", "5", "--out",
          str(tmp_path / "out"), *args],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "COLUMNS": "200"})
