@@ -319,7 +319,7 @@ class WyndaService:
         self._worker_idle.set()  # (the doorbell sees the stop)
         worker, writer, doorbell = self._threads
         worker.join()
-        doorbell.join()
+        doorbell.join(timeout=5.0)  # (its receive ends when the undeclared channel is empty)
         with self._lock:
             final = self.fleet.checkpoint()
         self._writes.put(final)
@@ -374,8 +374,8 @@ class WyndaService:
         Zenoh fills it, and the queue's drop policy is what an overload meets. When the
         doorbell is inside its blocking receive (the worker was idle), this returns at once:
         the doorbell enqueues what it receives first, which keeps arrival order."""
-        if not self._pull_lock.acquire(timeout=wait) if wait else \
-                not self._pull_lock.acquire(blocking=False):
+        lock = self._pull_lock
+        if not (lock.acquire(timeout=wait) if wait else lock.acquire(blocking=False)):
             return
         try:
             try_recv, enqueue = self._inbox.try_recv, self._enqueue
