@@ -199,10 +199,10 @@ class WyndaService:
         # every message, and the hand-offs between that thread and the worker cost more
         # than the sample itself: measured 14–17 µs of CPU per single sample (2,000 plants),
         # where the worker's own share is ≈ 2 µs.
-        self._inbox: Any = None
+        self._inbox: zenoh.handlers.Handler[zenoh.Sample] | None = None
         self._pull_lock = threading.Lock()  # the worker's bulk pull or the doorbell's recv
-        self._worker_idle = threading.Event()  # the worker sleeps: the doorbell may ring
-        self._idle = False
+        # The worker sleeps: the doorbell may ring, and a repair reply wakes it.
+        self._worker_idle = threading.Event()
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._writes: queue.Queue[Any] = queue.Queue()
@@ -363,8 +363,7 @@ class WyndaService:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh's thread (a repair fetch's reply): enqueue and wake the worker."""
         self._enqueue(sample)
-        if self._idle:
-            self._idle = False
+        if self._worker_idle.is_set():
             self._wake.set()
 
     def _pull(self, *, wait: float = 0.0) -> None:
@@ -378,6 +377,7 @@ class WyndaService:
         if not (lock.acquire(timeout=wait) if wait else lock.acquire(blocking=False)):
             return
         try:
+            assert self._inbox is not None
             try_recv, enqueue = self._inbox.try_recv, self._enqueue
             for _ in range(self._inbox_size):
                 try:
@@ -395,6 +395,7 @@ class WyndaService:
         with the first sample that arrives. One GIL hand-off per idle-to-busy transition
         instead of one per message; under load the worker never sleeps and this never runs."""
         inbox = self._inbox
+        assert inbox is not None
         while not self._stopping.is_set():
             self._worker_idle.wait()
             if self._stopping.is_set():
@@ -506,14 +507,12 @@ class WyndaService:
                     if not self._queue:
                         break
                 else:
-                    self._idle = True
                     self._worker_idle.set()
                     self._pull()  # (what arrived before the doorbell could listen)
                     if not self._queue:
                         self._wake.wait(wait)
                     self._wake.clear()
                     self._worker_idle.clear()
-                    self._idle = False
                     self._pull()
             messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
