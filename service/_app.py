@@ -56,7 +56,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from types import FrameType
 from typing import Any, Final
@@ -84,6 +84,7 @@ from service._fleet import (
 from service._settings import ServiceSettings, zenoh_config
 from service._store import PlantRecord, Store
 from service.engine import DriftBank, DriftConfig, ObserverBank, SnapshotError, WyNDAObserver
+from service.engine._parallel import PARTS
 
 __all__ = ["WyndaService", "serve"]
 
@@ -342,53 +343,71 @@ class WyndaService:
 
     # --- ingest -----------------------------------------------------------------------------
 
-    def _enqueue(self, sample: zenoh.Sample) -> None:
-        """Into the ingest queue as (plant id, payload, encoding), or dropped and counted when
-        either bound is reached (what is dropped is not copied out of Zenoh's buffer)."""
-        payload = sample.payload
-        size = len(payload)
+    def _admit(self, samples: Iterable[zenoh.Sample]) -> None:
+        """Into the ingest queue as (plant id, payload, encoding), each sample, or dropped and
+        counted when either bound is reached (what is dropped is not copied out of Zenoh's
+        buffer). One lock acquisition for all of `samples`: the worker admits a whole pull at
+        once, and the per-sample cost is then Zenoh's own accessors (≈ 1.2 µs)."""
+        head = len(_SAMPLE_HEAD)
+        queue = self._queue
+        entries: list[tuple[str, bytes, str]] = []
+        append = entries.append
         with self._queue_lock:
-            if len(self._queue) >= self._capacity or \
-                    self._queued_bytes + size > self._byte_capacity:
-                self._dropped += 1
-                return
-            self._queued_bytes += size
-        plant_id = str(sample.key_expr)[len(_SAMPLE_HEAD):]
-        if self._unattributed:  # which publisher speaks for which plant, to name a miss
-            info = sample.source_info
-            if info is not None and info.source_id is not None:
-                self._sources[str(info.source_id)] = plant_id
-        self._queue.append((plant_id, payload.to_bytes(), str(sample.encoding)))
+            room = self._capacity - len(queue)
+            budget = self._byte_capacity - self._queued_bytes
+            dropped = 0
+            for sample in samples:
+                payload = sample.payload
+                size = len(payload)
+                if room <= 0 or size > budget:
+                    dropped += 1
+                    continue
+                room -= 1
+                budget -= size
+                plant_id = str(sample.key_expr)[head:]
+                if self._unattributed:  # which publisher speaks for which plant, to name a miss
+                    info = sample.source_info
+                    if info is not None and info.source_id is not None:
+                        self._sources[str(info.source_id)] = plant_id
+                append((plant_id, payload.to_bytes(), str(sample.encoding)))
+            queue.extend(entries)
+            self._queued_bytes = self._byte_capacity - budget
+            self._dropped += dropped
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh's thread (a repair fetch's reply): enqueue and wake the worker."""
-        self._enqueue(sample)
+        self._admit((sample,))
         if self._worker_idle.is_set():
             self._wake.set()
+
+    def _received(self) -> Iterator[zenoh.Sample]:
+        """What the inbox holds now (at most `inbox_size`: the loop is bounded), without
+        waiting."""
+        assert self._inbox is not None
+        try_recv = self._inbox.try_recv
+        for _ in range(self._inbox_size):
+            try:
+                sample = try_recv()
+            except zenoh.ZError:  # undeclared (stopping) and empty
+                return
+            if sample is None:
+                return
+            yield sample
 
     def _pull(self, *, wait: float = 0.0) -> None:
         """Worker: move everything the inbox holds into the ingest queue.
 
-        A few hundred ns a message (no GIL hand-off), so the inbox is emptied far faster than
-        Zenoh fills it, and the queue's drop policy is what an overload meets. When the
-        doorbell is inside its blocking receive (the worker was idle), this returns at once:
-        the doorbell enqueues what it receives first, which keeps arrival order."""
+        ≈ 1.5 µs a message and no GIL hand-off, so the inbox is emptied faster than Zenoh
+        fills it, and the queue's drop policy is what an overload meets. When the doorbell is
+        inside its blocking receive (the worker was idle), this returns at once: the doorbell
+        enqueues what it receives first, which keeps arrival order."""
         lock = self._pull_lock
         if not (lock.acquire(timeout=wait) if wait else lock.acquire(blocking=False)):
             return
         try:
-            assert self._inbox is not None
-            try_recv, enqueue = self._inbox.try_recv, self._enqueue
-            for _ in range(self._inbox_size):
-                try:
-                    sample = try_recv()
-                except zenoh.ZError:  # undeclared (stopping) and empty
-                    return
-                if sample is None:
-                    return
-                enqueue(sample)
+            self._admit(self._received())
         finally:
-            self._pull_lock.release()
+            lock.release()
 
     def _doorbell(self) -> None:
         """Doorbell thread: while the worker sleeps, block on the inbox and wake the worker
@@ -405,7 +424,7 @@ class WyndaService:
                     sample = inbox.recv()
                 except zenoh.ZError:  # the subscriber is undeclared: the service stops
                     return
-                self._enqueue(sample)
+                self._admit((sample,))
             self._worker_idle.clear()
             self._wake.set()
 
@@ -923,6 +942,12 @@ def _warm_up() -> None:
                  np.zeros((1, 1)), np.zeros((1, 1, 1)))
     bank.step([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)))
     bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
+    if PARTS > 1:  # the kernels that split large micro-batches over the cores
+        one = np.array([0, 1], dtype=np.int64)
+        step = bank.step_rounds_unchecked(np.array([slot], dtype=np.int64), np.zeros((1, 1)),
+                                          np.zeros((1, 1, 1)), one, one)
+        drift.update_unchecked(bank, step.slots, step, np.zeros(1), np.zeros(1),
+                               np.zeros((1, 1)), np.zeros((1, 1, 1)), one)
 
 
 def _freeze_long_lived(frozen: int, plants: int) -> int:

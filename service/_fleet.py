@@ -80,6 +80,7 @@ from service.engine import (
     SnapshotError,
     WyNDAObserver,
 )
+from service.engine._parallel import PARALLEL_MIN_ROWS, PARTS
 
 __all__ = ["Checkpoint", "Fleet", "FleetFullError", "IngestResult", "Outgoing",
            "RegisterOutcome", "RegistrationRateError", "SpecConflictError", "UnknownPlantError",
@@ -506,6 +507,32 @@ class Checkpoint:
     def records(self) -> list[PlantRecord]:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [entry.record() for entry in self.entries]
+
+
+def _rounds(slots: np.ndarray, rank: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The order to step rows in, given each row's plant (`slots`) and its rank among that
+    plant's rows: (round bounds, the permutation, part bounds or None).
+
+    Rows are ordered by round (rank) — round r holds each plant's r-th row, so a plant's rows
+    are stepped in order and no round holds a plant twice. A micro-batch of at least
+    `PARALLEL_MIN_ROWS` rows on a machine with several cores is first split into `PARTS`
+    groups of plants (slot mod PARTS) and ordered by (part, round): each part's rounds are
+    consecutive, and the kernels step the parts concurrently (`engine/_parallel.py`)."""
+    m = slots.shape[0]
+    if PARTS == 1 or m < PARALLEL_MIN_ROWS:
+        by_round = np.argsort(rank, kind="stable")
+        return np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2)), by_round, None
+    span = int(rank.max()) + 1
+    key = (slots % PARTS) * span + rank
+    by_round = np.argsort(key, kind="stable")
+    key = key[by_round]
+    new_round = np.ones(m, dtype=bool)
+    new_round[1:] = key[1:] != key[:-1]
+    starts = np.flatnonzero(new_round)
+    bounds = np.append(starts, m)
+    parts = np.searchsorted(key[starts] // span, np.arange(PARTS + 1))
+    return bounds, by_round, parts
 
 
 class Fleet:
@@ -1117,10 +1144,9 @@ class Fleet:
         starts[1:] = slots[1:] != slots[:-1]
         position = np.arange(slots.shape[0])
         rank = position - np.maximum.accumulate(np.where(starts, position, 0))
-        by_round = np.argsort(rank, kind="stable")
+        bounds, by_round, parts = _rounds(slots, rank)
         source = source[by_round]
         slots, seq = slots[by_round], seq[by_round]
-        bounds = np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2))
         t = np.concatenate(rows.t)[source]
         Y = np.concatenate(rows.y).reshape(-1, n)[source]
         U = self._inputs(rows)
@@ -1129,7 +1155,8 @@ class Fleet:
         Psi, psi_known = self._device_psi(rows, total, n, p, source)
         self._library_psi(group, slots, Y, U, Psi, psi_known)
         self._first_measurements(group, slots, Y)
-        step = group.bank.step_rounds(slots, Y, Psi, bounds)
+        # (every array built here, in the checked forms: the bank's checks are skipped)
+        step = group.bank.step_rounds_unchecked(slots, Y, Psi, bounds, parts)
         for row, error in step.row_errors.items():
             plant = group.plants[int(slots[row])]
             result.rejected += 1
@@ -1158,7 +1185,9 @@ class Fleet:
         group.dirty[done] = True
         result.applied += int(done.shape[0])
         # Last, once the samples are fully booked: detection only adds to what is published.
-        for event in group.drift.update(group.bank, slots, step, seq, t, Y, Psi):
+        for event in group.drift.update_unchecked(
+                group.bank, slots, step, seq.astype(np.float64), t, Y, Psi,
+                None if parts is None else bounds[parts]):
             self._alert(group.plants[event.slot], event, result.out)
 
     def _alert(self, plant: Plant, event: DriftEvent, out: Outgoing) -> None:

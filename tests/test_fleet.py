@@ -174,6 +174,40 @@ def test_many_plants_one_ingest_match_offline() -> None:
         assert (model.last_seq, model.samples_applied) == (s.seq(29), 30)
 
 
+@pytest.mark.parametrize("parts", [2, 3])
+def test_large_micro_batch_split_over_cores_is_bit_identical(
+        parts: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A micro-batch of at least PARALLEL_MIN_ROWS rows is stepped (and watched for drift)
+    in groups of plants run concurrently: every plant, every ParamUpdate and every detector
+    equal the serial run and the offline observer, bit for bit."""
+    from service import _fleet
+    spec = psi_spec(every=7)
+    streams = [device_stream(f"big-{i}", seed=300 + i, n_samples=40 + i % 5) for i in range(61)]
+    messages = [s.batch(a, min(a + 20, s.Y.shape[0])) for a in range(0, 45, 20)
+                for s in streams if a < s.Y.shape[0]]
+    assert sum(s.Y.shape[0] for s in streams) >= _fleet.PARALLEL_MIN_ROWS
+    runs = {}
+    for label, count in (("serial", 1), ("parts", parts)):
+        monkeypatch.setattr(_fleet, "PARTS", count)
+        fleet = fleet_with(streams, spec)
+        result = fleet.ingest(messages, now=0.0)
+        assert result.applied == sum(s.Y.shape[0] for s in streams)
+        runs[label] = (fleet, sorted((u.plant_id, u.seq, raw(u.theta), raw(u.x_hat))
+                                     for u in updates(result)))
+    (serial, serial_updates), (split, split_updates) = runs["serial"], runs["parts"]
+    assert split_updates
+    assert split_updates == serial_updates
+    for s in streams:
+        assert s.Psi is not None
+        reference, _ = offline(spec, s.Y, s.Psi)
+        assert_matches(split, s.plant_id, reference)
+
+    def detectors(fleet: Fleet) -> list[Any]:
+        return [(r.plant_id, {k: raw(v) for k, v in r.drift["detector"].items()})
+                for r in fleet.checkpoint().records()]
+    assert detectors(split) == detectors(serial)
+
+
 def _deliver(form: str, streams: Sequence[Stream]) -> Fleet:
     """The same 24 samples per plant, delivered in one of several forms."""
     fleet = fleet_with(streams, psi_spec())

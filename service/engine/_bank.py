@@ -244,19 +244,39 @@ class ObserverBank:
             )
         bound_array = bound_array.astype(np.int64)
         slot_array = self._checked_slots(slot_array, bound_array)
+        n, p = self.n_states, self.n_params
+        return self.step_rounds_unchecked(slot_array, as_array(Y, "Y", (m, n)),
+                                          as_array(Psi, "Psi", (m, n, p)), bound_array)
+
+    def step_rounds_unchecked(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
+                              bounds: np.ndarray, parts: np.ndarray | None = None
+                              ) -> BankStepResult:
+        """`step_rounds` without its argument checks, for a caller that built the arrays
+        itself in the checked forms: `slots` int64, occupied and distinct within each round,
+        `bounds` int64 from 0 to len(slots), non-decreasing, `Y` (m, n) and `Psi` (m, n, p)
+        float64 (the Fleet: its micro-batches are small, and the checks cost ≈ 30 µs each
+        time). Wrong arrays here corrupt the bank: never pass anything from outside.
+
+        `parts`: int64 round bounds of groups of rounds that share no plant, to be stepped
+        concurrently (rounds parts[q]:parts[q+1] are group q; see `_parallel.py`); None: one
+        loop over the rounds."""
+        slot_array, bound_array, Y_arr, Psi_arr = slots, bounds, Y, Psi
+        m = int(slot_array.shape[0])
         n, p, lay = self.n_states, self.n_params, self._layout
-        Y_arr = as_array(Y, "Y", (m, n))
-        Psi_arr = as_array(Psi, "Psi", (m, n, p))
         outs = np.empty((m, lay.output_size))
         status = np.empty(m, dtype=np.int64)
         if (self._configs[slot_array, CFG_SAFEGUARDS] == 0.0).any():
             for a, b in zip(bound_array[:-1].tolist(), bound_array[1:].tolist(), strict=True):
                 self._step_into(slot_array[a:b], Y_arr[a:b], Psi_arr[a:b], outs[a:b],
                                 status[a:b])
-        else:
+        elif parts is None:
             _kernel.step_bank_rounds(n, p, self._offsets, self._states, self._configs,
                                      slot_array, Y_arr, Psi_arr, outs, status, self._scratch,
                                      bound_array)
+        else:
+            _kernel.step_bank_parts(n, p, self._offsets, self._states, self._configs,
+                                    slot_array, Y_arr, Psi_arr, outs, status, self._scratch,
+                                    bound_array, parts)
         return self._result(slot_array, Y_arr, Psi_arr, outs, status)
 
     def _checked_slots(self, slots: np.ndarray, bounds: np.ndarray) -> np.ndarray:

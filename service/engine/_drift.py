@@ -513,6 +513,23 @@ def _update_rows(  # pragma: no cover - compiled
                     X[o_TR + j] = theta[r, j]
 
 
+@nb.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
+def _update_parts(  # pragma: no cover - compiled
+    n: int, p: int, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray, ok: np.ndarray,
+    innov: np.ndarray, Gout: np.ndarray, Kx: np.ndarray, Psi: np.ndarray, theta: np.ndarray,
+    seq: np.ndarray, t: np.ndarray, events: np.ndarray, stat_out: np.ndarray,
+    scores_out: np.ndarray, parts: np.ndarray,
+) -> None:
+    """`_update_rows` over the row ranges parts[q]:parts[q+1], concurrently: no plant has
+    rows in two ranges, so each range runs in order on a thread of its own (`_parallel.py`)."""
+    for q in nb.prange(parts.shape[0] - 1):
+        a, b = parts[q], parts[q + 1]
+        if b > a:
+            _update_rows(n, p, states, cfgs, slots[a:b], ok[a:b], innov[a:b], Gout[a:b],
+                         Kx[a:b], Psi[a:b], theta[a:b], seq[a:b], t[a:b], events[a:b],
+                         stat_out[a:b], scores_out[a:b])
+
+
 class DriftBank:
     """Drift-detector state for the plants of one (n, p) `ObserverBank`, by bank slot.
 
@@ -635,14 +652,33 @@ class DriftBank:
         Psi_arr = as_array(Psi, "Psi", (m, n, p))
         if not np.isfinite(t_arr).all():
             raise InvalidArgumentError("t", "finite times", "a non-finite value")
+        return self.update_unchecked(bank, slot_arr.astype(np.int64), step,
+                                     seq_arr.astype(np.float64), t_arr, Y_arr, Psi_arr)
+
+    def update_unchecked(self, bank: ObserverBank, slots: np.ndarray, step: BankStepResult,
+                         seq: np.ndarray, t: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
+                         parts: np.ndarray | None = None) -> list[DriftEvent]:
+        """`update` without its argument checks, for a caller that built every array itself
+        in the checked forms: `slots` int64 (the step's), `seq` float64, `t` (m,) finite,
+        `Y` (m, n), `Psi` (m, n, p), all float64 (the Fleet: its micro-batches are small,
+        and the checks cost ≈ 20 µs each time). `parts`: int64 row bounds of groups of rows
+        that share no plant, to run concurrently (see `_parallel.py`); None: one loop."""
+        n, p = self._n, self._p
+        slot_arr, seq_arr, t_arr, Y_arr, Psi_arr = slots, seq, t, Y, Psi
+        m = int(slot_arr.shape[0])
         events = np.zeros(m, dtype=np.int64)
         stats = np.zeros(m)
         scores = np.zeros((m, p))
         # The loop reads row r of each array only when ok[r]: refused rows may hold anything.
         ok = step.ok & np.isfinite(Psi_arr).all(axis=(1, 2))
-        _update_rows(n, p, self._states, self._cfgs, slot_arr.astype(np.int64), ok,
-                     step.innovation, step.Gamma, step.K_x, Psi_arr, step.theta_hat,
-                     seq_arr.astype(np.float64), t_arr, events, stats, scores)
+        if parts is None:
+            _update_rows(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
+                         step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
+                         events, stats, scores)
+        else:
+            _update_parts(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
+                          step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
+                          events, stats, scores, parts)
         out: list[DriftEvent] = []
         if not events.any():  # the common case: nothing to report or undo
             return out

@@ -62,6 +62,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from service.engine import _parallel  # noqa: F401  (configures numba's threads first)
+
 STATUS_OK = 0
 STATUS_Y_NOT_FINITE = 1
 STATUS_PSI_NOT_FINITE = 2
@@ -74,6 +76,7 @@ BLOCK = 64  # plants per block: the block's working set stays in L1/L2 for (n, p
 
 # Cached on disk next to this module, so only the first process pays the compile (~15 s).
 _jit = nb.njit(cache=True, error_model="numpy", nogil=True)
+_jit_parallel = nb.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
 
 
 @_jit
@@ -1042,6 +1045,29 @@ def step_bank_rounds(  # pragma: no cover - compiled
         a, b = bounds[r], bounds[r + 1]
         _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
                    status[a:b], X, C, O, Yb, Pb, T, st)
+
+
+@_jit_parallel
+def step_bank_parts(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+    bounds: np.ndarray, parts: np.ndarray,
+) -> None:
+    """`step_bank_rounds` with its rounds split into parts run concurrently (`_parallel.py`):
+    rounds parts[q]:parts[q+1] are part q's, and no plant appears in two parts, so each part
+    steps its rounds in order on a thread of its own."""
+    for q in nb.prange(parts.shape[0] - 1):
+        first, last = parts[q], parts[q + 1]
+        if last <= first:
+            continue
+        width = min(BLOCK, max(bounds[last] - bounds[first], 1))
+        X, C, O, Yb, Pb, T, st = _workspace(
+            n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+        )
+        for r in range(first, last):
+            a, b = bounds[r], bounds[r + 1]
+            _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
+                       status[a:b], X, C, O, Yb, Pb, T, st)
 
 
 @_jit
