@@ -82,7 +82,7 @@ from service._fleet import (
     report_for,
 )
 from service._settings import ServiceSettings, zenoh_config
-from service._store import PlantRecord, Store
+from service._store import EncodedRecords, PlantRecord, Store
 from service.engine import DriftBank, DriftConfig, ObserverBank, SnapshotError, WyNDAObserver
 from service.engine._parallel import PARTS
 
@@ -98,6 +98,12 @@ _STOP: Final = object()
 _REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
+# The worker encodes a periodic checkpoint between micro-batches (see `_encode_some`): in
+# steps of this many plants, for at least _ENCODE_MIN_S a loop and at least _ENCODE_SHARE of
+# the time its micro-batch took (a 10⁴-plant checkpoint is ≈ 0.5 s of encoding).
+_ENCODE_STEP: Final = 16
+_ENCODE_MIN_S: Final = 0.001
+_ENCODE_SHARE: Final = 0.25
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
@@ -213,6 +219,10 @@ class WyndaService:
         # one per plant.
         self._save_soon = False
         self._writer_busy = False  # the writer is serialising a checkpoint
+        # The periodic checkpoint the worker is encoding, and the index of its next plant;
+        # encoded rows wait in `_encoded` until a transaction's worth is ready.
+        self._encoding: tuple[Checkpoint, int] | None = None
+        self._encoded: list[EncodedRecords] = []
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -528,11 +538,12 @@ class WyndaService:
                 else:
                     self._worker_idle.set()
                     self._pull()  # (what arrived before the doorbell could listen)
-                    if not self._queue:
+                    if not self._queue and self._encoding is None:
                         self._wake.wait(wait)
                     self._wake.clear()
                     self._worker_idle.clear()
                     self._pull()
+            began = time.perf_counter()
             messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
                 self._note_misses()
@@ -552,13 +563,18 @@ class WyndaService:
                     self._save_soon = False
                     changed = [pid for pid in self.fleet.dirty if pid in self.fleet]
                     self._writes.put(self.fleet.checkpoint(plant_ids=changed))
-            if now >= checkpoint_due and not self._writer_busy:
-                # (while the writer is still on the previous one, plants stay dirty: the
-                # next checkpoint takes them, so checkpoints never pile up in memory)
+            if now >= checkpoint_due and self._encoding is None and not self._writer_busy:
+                # (while the previous one is still being encoded or written, plants stay
+                # dirty: the next checkpoint takes them, so checkpoints never pile up)
                 checkpoint_due = now + s.snapshot_interval_s
                 full, self._full_checkpoint = self._full_checkpoint, False
                 with self._lock:
-                    self._writes.put(self.fleet.checkpoint(dirty_only=not full))
+                    checkpoint = self.fleet.checkpoint(dirty_only=not full)
+                if len(checkpoint):
+                    self._encoding = (checkpoint, 0)
+            if self._encoding is not None:
+                self._encode_some(max(_ENCODE_MIN_S,
+                                      _ENCODE_SHARE * (time.perf_counter() - began)))
             if now >= log_due:
                 log_due = now + s.stats_interval_s
                 t0, received0, applied0 = last_log
@@ -683,8 +699,41 @@ class WyndaService:
 
     # --- persistence ------------------------------------------------------------------------
 
+    def _encode_some(self, budget_s: float) -> None:
+        """Worker: encode the next plants of the periodic checkpoint for about `budget_s`, and
+        hand the writer a transaction's worth (`_WRITE_SLICE` plants) at a time.
+
+        Encoding is Python work under the GIL (≈ 50 µs a plant). On the writer thread it
+        competed with the worker for the GIL: every time the worker released it (a compiled
+        kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
+        checkpoint slowed the worker several-fold for a second and put its stall in the
+        latency tail. Done here in short steps there is no contention; the writer is left
+        with SQLite itself, which runs without the GIL."""
+        assert self._encoding is not None
+        assert self._store is not None
+        checkpoint, start = self._encoding
+        deadline = time.perf_counter() + budget_s
+        try:
+            while start < len(checkpoint) and time.perf_counter() < deadline:
+                stop = min(start + _ENCODE_STEP, len(checkpoint))
+                self._encoded.append(self._store.encode(checkpoint.slice(start, stop)
+                                                        .records()))
+                start = stop
+        except Exception:  # a bug must not stop the worker; the next checkpoint is full
+            log.exception("encoding a checkpoint failed: the next checkpoint saves every "
+                          "plant")
+            self._full_checkpoint = True
+            self._encoding, self._encoded = None, []
+            return
+        done = start >= len(checkpoint)
+        self._encoding = None if done else (checkpoint, start)
+        if done or sum(map(len, self._encoded)) >= _WRITE_SLICE:
+            self._writes.put(EncodedRecords([row for part in self._encoded
+                                             for row in part.rows]))
+            self._encoded = []
+
     def _write(self) -> None:
-        """Writer thread: serialise checkpoints and deletions into SQLite, in order."""
+        """Writer thread: write checkpoints and deletions into SQLite, in order."""
         store = self._store
         assert store is not None
         while True:
@@ -693,11 +742,13 @@ class WyndaService:
                 return
             self._writer_busy = True
             try:
-                if isinstance(job, Checkpoint):
-                    # In slices, resting 4× as long as each slice took: serialising 10⁴
-                    # observers holds the GIL for ~0.5 s, and the worker must not be starved
-                    # of it (a checkpoint then spreads over ~2.5 s of its interval). The
-                    # final checkpoint at shutdown runs flat out.
+                if isinstance(job, EncodedRecords):  # a periodic checkpoint's slice
+                    store.save_encoded(job)
+                elif isinstance(job, Checkpoint):
+                    # (registrations, and the final checkpoint.) In slices, resting 4× as
+                    # long as each slice took: serialising 10⁴ observers holds the GIL for
+                    # ~0.5 s, and the worker must not be starved of it. The final checkpoint
+                    # at shutdown runs flat out.
                     for start in range(0, len(job), _WRITE_SLICE):
                         began = time.perf_counter()
                         store.save(job.slice(start, start + _WRITE_SLICE).records())

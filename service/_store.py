@@ -50,7 +50,7 @@ from schemas.messages import PlantSpec
 from service._errors import StoreError
 from service.engine import SnapshotError, WyNDAObserver
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "PlantRecord", "Store"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "PlantRecord", "Store"]
 
 APPLICATION_ID: Final = 0x57594E44  # "WYND"
 SCHEMA_VERSION: Final = 2
@@ -228,6 +228,16 @@ def _plausible_header(header: bytes) -> bool:
 
 
 # --- the store -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class EncodedRecords:
+    """PlantRecords encoded for `Store.save_encoded` (made by `Store.encode`)."""
+
+    rows: list[_Row]
+
+    def __len__(self) -> int:
+        return len(self.rows)
 
 
 class Store:
@@ -478,6 +488,17 @@ class Store:
                 encoded (nothing written).
             StoreError: SQLite refused the write (nothing written).
         """
+        return self.save_encoded(self.encode(records))
+
+    @staticmethod
+    def encode(records: Iterable[PlantRecord]) -> EncodedRecords:
+        """The records as the rows `save_encoded` writes: the Python half of `save` (the
+        service does it on its worker thread, between micro-batches, so that no second thread
+        competes with the worker for the GIL), without touching the database.
+
+        Raises:
+            InvalidArgumentError: as `save`.
+        """
         packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
         saved_at = time.time()
         rows: list[_Row] = []
@@ -498,6 +519,15 @@ class Store:
                 saved_at,
                 None if record.drift is None else _encode_blob(packer, record.drift, "drift"),
             ))
+        return EncodedRecords(rows)
+
+    def save_encoded(self, encoded: EncodedRecords) -> int:
+        """Write what `encode` made, in one transaction (all or nothing); the number saved.
+
+        Raises:
+            StoreError: SQLite refused the write (nothing written).
+        """
+        rows = encoded.rows
         with self._lock:
             conn = self._connection()
             try:

@@ -151,6 +151,29 @@ def test_a_plant_given_twice_in_one_save_keeps_the_last(store: Store) -> None:
     assert [r.epoch for r in store.load()] == [2]
 
 
+def test_encode_then_save_encoded_equals_save(tmp_path: Path) -> None:
+    """The two halves of save (encoding without the database, then one transaction) store
+    what save stores; encoding writes nothing, and a bad record is refused while encoding."""
+    records = [make_record("p1", epoch=1, last_seq=7), make_record("p2", last_seq=None)]
+    whole = Store.open(tmp_path / "whole")
+    halves = Store.open(tmp_path / "halves")
+    try:
+        whole.save(records)
+        encoded = Store.encode(records)
+        assert len(encoded) == 2
+        assert halves.load() == []  # nothing written before save_encoded
+        assert halves.save_encoded(encoded) == 2
+        a, b = whole.load(), halves.load()
+        assert summary(a) == summary(b)
+        for x, y in zip(a, b, strict=True):
+            assert same_snapshot(x.observer, y.observer)
+        with pytest.raises(InvalidArgumentError):
+            Store.encode([records[0], "not a record"])  # type: ignore[list-item]
+    finally:
+        whole.close()
+        halves.close()
+
+
 def test_delete(store: Store) -> None:
     store.save([make_record("p1"), make_record("p2")])
     assert store.delete("p1") is True

@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 import numba as nb
@@ -217,7 +217,12 @@ class DriftConfig:
             self.threshold)
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # Every field is a scalar: a shallow dict is what dataclasses.asdict would give, at
+        # a tenth of its cost (a checkpoint asks once per plant).
+        return {name: getattr(self, name) for name in _CONFIG_FIELDS}
+
+
+_CONFIG_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(DriftConfig))
 
 
 @dataclass(slots=True)
