@@ -46,6 +46,8 @@ queue never blocks Zenoh's threads.
 from __future__ import annotations
 
 import collections
+import ctypes
+import ctypes.util
 import functools
 import gc
 import json
@@ -104,6 +106,11 @@ _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice 
 _ENCODE_STEP: Final = 16
 _ENCODE_MIN_S: Final = 0.001
 _ENCODE_SHARE: Final = 0.25
+# `_release_freed_memory`: every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak of
+# _TRIM_AFTER_DEPTH messages (each trim: ≤ 9 ms measured, with a full 200,000-message queue)
+_TRIM_EVERY_S: Final = 10.0
+_TRIM_SOON_S: Final = 2.0
+_TRIM_AFTER_DEPTH: Final = 4096
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
@@ -528,8 +535,15 @@ class WyndaService:
         save_soon_due = 0.0
         log_due = time.monotonic() + s.stats_interval_s
         last_log = (time.monotonic(), 0, 0)
+        peak, trimmed = 0, 0.0
         while True:
             self._pull()
+            # Freed memory back to the system: soon after a burst, and now and then anyway.
+            peak = max(peak, len(self._queue))
+            since = time.monotonic() - trimmed
+            if since >= _TRIM_EVERY_S or (peak >= _TRIM_AFTER_DEPTH and since >= _TRIM_SOON_S):
+                peak, trimmed = 0, time.monotonic()
+                _release_freed_memory()
             if not self._queue:
                 if self._stopping.is_set():
                     self._pull(wait=1.0)  # what the inbox still holds (the doorbell quits)
@@ -999,6 +1013,30 @@ def _warm_up() -> None:
                                           np.zeros((1, 1, 1)), one, one)
         drift.update_unchecked(bank, step.slots, step, np.zeros(1), np.zeros(1),
                                np.zeros((1, 1)), np.zeros((1, 1, 1)), one)
+
+
+def _load_malloc_trim() -> Callable[[int], int] | None:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim: Callable[[int], int] = libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        return None
+    return trim
+
+
+_MALLOC_TRIM = _load_malloc_trim() if sys.platform.startswith("linux") else None
+
+
+def _release_freed_memory() -> None:
+    """Give the heap pages a burst left free back to the system (glibc's malloc_trim).
+
+    A burst that fills the queue and the inbox (thousands of payloads, Zenoh's receive
+    buffers, a large micro-batch's arrays) is freed once applied, but glibc keeps most of
+    the freed memory in the arenas of the threads that allocated it, so RSS ratchets up with
+    every new peak (seen in the soak: +10–20 % over a minute at a load the service sustains).
+    Trimming brings it back to what is live; it costs a few ms (see `_TRIM_EVERY_S`)."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 def _freeze_long_lived(frozen: int, plants: int) -> int:
