@@ -34,6 +34,9 @@ and samples_applied stands still. Per phase:
   sample of the overload show as gaps only with its next sample, i.e. in the recovery run:
   once every plant has sent again, the gaps of both runs add up to the dropped samples.
 
+Service log: no warning or error, except the one overload warning ("ingest queue overflowing:
+reordering off") in a run whose queue overflowed, which is counted apart.
+
 Warm-up: 15 s of the 60 s phases (quick: 3 s of 10 s; tiny: 0.5 s of 2 s, RSS every 0.5 s).
 Exit status: 0 every criterion met, 2 some missed, 1 the benchmark itself failed.
 
@@ -78,6 +81,7 @@ DEVICES: Final = Path(__file__).resolve().parent / "_soak_devices.py"
 HZ: Final = 100.0
 STATS_S: Final = 0.5
 RSS_GROWTH: Final = 0.05
+_OVERLOAD_WARNING: Final = "ingest queue overflowing: reordering off"  # the service's words
 
 
 @dataclass
@@ -259,18 +263,26 @@ class Soak:
         final = self.svc.stats()
         self.svc.stop()
         findings = log_findings(self.svc.log_path)
+        # An overloaded phase is meant to overflow the queue, and the service says so (one
+        # warning each time it switches reordering off): expected there, counted apart.
+        overloaded = any(run.delta("queue_dropped") > 0 for run, _ in (p1, p2))
+        expected = [line for line in findings if overloaded and _OVERLOAD_WARNING in line]
+        findings = [line for line in findings if line not in expected]
         for run, recovery in (p1, p2):
             phase_rows(report, run, recovery)
         report.section("whole run")
         report.row("service log warnings/errors", str(len(findings)), "0", not findings,
                    value=len(findings))
+        if expected:
+            report.row("  and the overload warning of an overloaded phase", str(len(expected)),
+                       value=len(expected))
         report.notes.append(
             f"{final.samples_applied:,} samples applied, {final.queue_dropped:,} messages "
             f"dropped, {final.gaps:,} gaps, {final.params_published:,} ParamUpdates published; "
             f"the service stopped {self.svc.stop_s:.1f} s after SIGINT")
         report.notes.append("queue depth is polled every 0.5 s (a sampled maximum); the "
                             "queue's bound itself is enforced on every arrival")
-        report.notes.extend(f"service log: {line}" for line in findings[:10])
+        report.notes.extend(f"service log: {line}" for line in (findings + expected)[:10])
         report.how = (
             f"One service process (python -m wynda serve) and {args.devices} device "
             f"process(es) per phase (session.put, BLOCK) on 127.0.0.1; each phase is one paced "
