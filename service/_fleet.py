@@ -451,10 +451,12 @@ class _GroupCopy:
 
     @classmethod
     def of(cls, group: _Group, slot: int | None = None) -> _GroupCopy:
-        if slot is None:
-            return cls(group.bank.copy(), group.drift.copy(), group.last_seq.copy(),
-                       group.applied.copy(), group.duplicates.copy(), group.gaps.copy(),
-                       group.awaiting_x0.copy())
+        if slot is None:  # slots up to the highest occupied one (capacity doubles)
+            upto = max(group.plants, default=0) + 1
+            return cls(group.bank.copy(upto), group.drift.copy(upto),
+                       group.last_seq[:upto].copy(), group.applied[:upto].copy(),
+                       group.duplicates[:upto].copy(), group.gaps[:upto].copy(),
+                       group.awaiting_x0[:upto].copy())
         bank = ObserverBank(group.n, group.p, capacity=1)
         bank.add(group.bank.get(slot))
         drift = DriftBank(group.n, group.p, 1)

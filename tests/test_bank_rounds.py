@@ -312,6 +312,26 @@ def test_copy_is_equal_and_independent() -> None:
     assert slots[0] in twin
 
 
+def test_copy_of_the_first_rows_holds_those_plants_only() -> None:
+    """copy(rows) (what a checkpoint takes: up to the highest occupied slot) has capacity
+    `rows` and the plants below it, bit-identical; the copy steps like the bank."""
+    bank, _, slots = twin_banks(6)
+    S, Y, Psi, bounds = rounds_data(slots, (6, 2), seed=31)
+    bank.step_rounds(S, Y, Psi, bounds)
+    bank.remove(slots[2])
+    twin = bank.copy(4)
+    assert twin.capacity == 4
+    assert bank.capacity > 4
+    assert list(twin) == [slot for slot in bank if slot < 4]
+    at_copy = state_bytes(bank)
+    assert state_bytes(twin) == {slot: at_copy[slot] for slot in twin}
+    kept = [slot for slot in twin]
+    S2, Y2, Psi2, b2 = rounds_data(kept, (len(kept),), seed=32)
+    assert twin.step_rounds(S2, Y2, Psi2, b2).ok.all()
+    bank.step_rounds(S2, Y2, Psi2, b2)
+    assert state_bytes(twin) == {slot: state_bytes(bank)[slot] for slot in twin}
+
+
 def test_snapshot_of_a_slot_equals_the_observers_snapshot() -> None:
     """`bank.snapshot(slot)` is `bank.get(slot).snapshot()`: same keys, types and bits, and
     it restores to an observer that steps bit-identically."""

@@ -207,16 +207,19 @@ class ObserverBank:
         start = self._layout.s_x_prior
         self._states[slot_array.astype(np.int64), start : start + n] = X
 
-    def copy(self) -> ObserverBank:
+    def copy(self, rows: int | None = None) -> ObserverBank:
         """An independent bank in exactly this state (for a consistent checkpoint: copying the
         arrays is a memcpy, so the caller can hold its lock for microseconds and serialise the
-        copy at leisure)."""
+        copy at leisure). `rows`: copy slots 0 … rows-1 only (the copy's capacity); a checkpoint
+        needs no more than the highest occupied slot, and a bank's capacity doubles."""
+        rows = self.capacity if rows is None else min(check_count(rows, "rows"), self.capacity)
         twin = ObserverBank.__new__(ObserverBank)
         twin._layout, twin._offsets = self._layout, self._offsets
         twin._output_blocks = self._output_blocks
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
-        twin._states, twin._configs = self._states.copy(), self._configs.copy()
-        twin._occupied, twin._free = self._occupied.copy(), list(self._free)
+        twin._states, twin._configs = self._states[:rows].copy(), self._configs[:rows].copy()
+        twin._occupied = self._occupied[:rows].copy()
+        twin._free = [slot for slot in self._free if slot < rows]
         return twin
 
     def step_rounds(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray,

@@ -747,15 +747,17 @@ class DriftBank:
 
     # --- snapshots ---------------------------------------------------------------------------
 
-    def copy(self) -> DriftBank:
+    def copy(self, rows: int | None = None) -> DriftBank:
         """An independent copy (arrays copied, one memcpy each): what a checkpoint takes under
-        the service's lock before serialising outside it."""
+        the service's lock before serialising outside it. `rows`: slots 0 … rows-1 only."""
+        rows = self.capacity if rows is None else min(check_count(rows, "rows"), self.capacity)
         clone = DriftBank.__new__(DriftBank)
         clone._n, clone._p, clone._size = self._n, self._p, self._size
-        clone._states = self._states.copy()
-        clone._cfgs = self._cfgs.copy()
-        clone._configs = list(self._configs)  # DriftConfig is frozen: sharing is safe
-        clone._saved_lambda = dict(self._saved_lambda)
+        clone._states = self._states[:rows].copy()
+        clone._cfgs = self._cfgs[:rows].copy()
+        clone._configs = self._configs[:rows]  # DriftConfig is frozen: sharing is safe
+        clone._saved_lambda = {slot: value for slot, value in self._saved_lambda.items()
+                               if slot < rows}
         return clone
 
     def snapshot(self, slot: int) -> dict[str, Any]:
