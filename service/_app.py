@@ -996,23 +996,29 @@ def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
 
 def _warm_up() -> None:
     """Load the compiled kernels now (from numba's cache; compiling on a first run), so that
-    the first sample is not delayed by it and memory figures start from a loaded process."""
-    bank = ObserverBank(1, 1, capacity=1)
-    slot = bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
-                                  np.zeros(1), np.zeros(1)))
-    step = bank.step_rounds([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)), [0, 1])
-    drift = DriftBank(1, 1, 1)  # the detectors' compiled loop too
-    drift.configure(slot, DriftConfig())
-    drift.update(bank, step.slots, step, np.zeros(1, dtype=np.int64), np.zeros(1),
-                 np.zeros((1, 1)), np.zeros((1, 1, 1)))
-    bank.step([slot], np.zeros((1, 1)), np.zeros((1, 1, 1)))
-    bank.get(slot).step(np.zeros(1), np.zeros((1, 1)))
+    the first sample is not delayed by it and memory figures start from a loaded process.
+
+    Two plants, two rows: numba compiles one version per array layout, and a step's outputs
+    are column slices of one array, contiguous only when it has a single row. Warmed up with
+    one row, the first real micro-batch compiled the detector loop again, for half a minute
+    on a fresh machine, with the fleet's lock held."""
+    bank = ObserverBank(1, 1, capacity=2)
+    slots = [bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
+                                    np.zeros(1), np.zeros(1))) for _ in range(2)]
+    Y, Psi, bounds = np.zeros((2, 1)), np.zeros((2, 1, 1)), np.array([0, 2], dtype=np.int64)
+    step = bank.step_rounds(slots, Y, Psi, bounds)
+    drift = DriftBank(1, 1, 2)  # the detectors' compiled loop too
+    for slot in slots:
+        drift.configure(slot, DriftConfig())
+    drift.update(bank, step.slots, step, np.zeros(2, dtype=np.int64), np.zeros(2), Y, Psi)
+    bank.step(slots, Y, Psi)
+    bank.get(slots[0]).step(np.zeros(1), np.zeros((1, 1)))
     if PARTS > 1:  # the kernels that split large micro-batches over the cores
-        one = np.array([0, 1], dtype=np.int64)
-        step = bank.step_rounds_unchecked(np.array([slot], dtype=np.int64), np.zeros((1, 1)),
-                                          np.zeros((1, 1, 1)), one, one)
-        drift.update_unchecked(bank, step.slots, step, np.zeros(1), np.zeros(1),
-                               np.zeros((1, 1)), np.zeros((1, 1, 1)), one)
+        one_part = np.array([0, 1], dtype=np.int64)
+        step = bank.step_rounds_unchecked(np.array(slots, dtype=np.int64), Y, Psi, bounds,
+                                          one_part)
+        drift.update_unchecked(bank, step.slots, step, np.zeros(2), np.zeros(2), Y, Psi,
+                               bounds[one_part])
 
 
 def _load_malloc_trim() -> Callable[[int], int] | None:
