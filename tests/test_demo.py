@@ -19,9 +19,13 @@ ACCURATE = ("lorenz", "lotka_volterra", "van_der_pol", "maglev")  # within 1 % (
 
 def run_demo(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
     process = subprocess.Popen(
-        # 5 s: the drift comes at 2.5 s and its "cleared" 1.2-1.5 s later, at a moment that
-        # depends on how the samples fell into micro-batches (seen up to 4.01 s).
-        [sys.executable, "-m", "wynda", "demo", "--duration", "5", "--out",
+        # 8 s of wall time for the fleet's 20 s of plant time (2.5× real time; the drifting
+        # plants have 5 s of data): the drift comes at 2.5 s of plant time and its "cleared"
+        # 1.2-1.4 s later (3.73 and 3.90 s, seen in repeated runs here). How
+        # much later depends on how the device batches fell into micro-batches (a detector's
+        # action applies after the micro-batch of its alarm), so on the machine's load: with
+        # 5 s, one fresh-clone CI run saw one plant's "cleared" miss the end of its data.
+        [sys.executable, "-m", "wynda", "demo", "--duration", "8", "--out",
          str(tmp_path / "out"), *args],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "COLUMNS": "200"})
@@ -66,7 +70,8 @@ def test_the_demo_identifies_the_fleet_reports_the_drift_and_draws(tmp_path: Pat
     # Each alert is followed by its "cleared", once k̂ has settled near the new stiffness.
     cleared = re.findall(r"drift cleared: (\S+) at t = [0-9.]+ s; x2':x1 ([-0-9.]+) → ([-0-9.]+)",
                          result.stdout)
-    assert sorted(plant for plant, _, _ in cleared) == ["drifting-msd-000", "drifting-msd-001"]
+    assert sorted(plant for plant, _, _ in cleared) == ["drifting-msd-000", "drifting-msd-001"], \
+        result.stdout[-3000:]
     assert all(float(now) > -50.0 and float(before) < -70.0 for _, before, now in cleared)
     # The plots: three non-trivial PNG images.
     for name in ("convergence.png", "drift.png", "throughput.png"):
