@@ -84,7 +84,7 @@ from service._fleet import (
     report_for,
 )
 from service._settings import ServiceSettings, zenoh_config
-from service._store import EncodedRecords, PlantRecord, Store
+from service._store import EncodedRecords, EncodedRow, PlantRecord, Store
 from service.engine import DriftBank, DriftConfig, ObserverBank, SnapshotError, WyNDAObserver
 from service.engine._parallel import PARTS
 
@@ -225,11 +225,11 @@ class WyndaService:
         # within SAVE_SOON_S, one transaction for a whole burst of registrations rather than
         # one per plant.
         self._save_soon = False
-        self._writer_busy = False  # the writer is serialising a checkpoint
+        self._writer_busy = False  # the writer is on a job (a checkpoint's slice, a deletion)
         # The periodic checkpoint the worker is encoding, and the index of its next plant;
         # encoded rows wait in `_encoded` until a transaction's worth is ready.
         self._encoding: tuple[Checkpoint, int] | None = None
-        self._encoded: list[EncodedRecords] = []
+        self._encoded: list[EncodedRow] = []
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -730,8 +730,8 @@ class WyndaService:
         try:
             while start < len(checkpoint) and time.perf_counter() < deadline:
                 stop = min(start + _ENCODE_STEP, len(checkpoint))
-                self._encoded.append(self._store.encode(checkpoint.slice(start, stop)
-                                                        .records()))
+                self._encoded += self._store.encode(checkpoint.slice(start, stop)
+                                                    .records()).rows
                 start = stop
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
             log.exception("encoding a checkpoint failed: the next checkpoint saves every "
@@ -741,9 +741,8 @@ class WyndaService:
             return
         done = start >= len(checkpoint)
         self._encoding = None if done else (checkpoint, start)
-        if done or sum(map(len, self._encoded)) >= _WRITE_SLICE:
-            self._writes.put(EncodedRecords([row for part in self._encoded
-                                             for row in part.rows]))
+        if done or len(self._encoded) >= _WRITE_SLICE:
+            self._writes.put(EncodedRecords(self._encoded))
             self._encoded = []
 
     def _write(self) -> None:

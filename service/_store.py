@@ -50,7 +50,8 @@ from schemas.messages import PlantSpec
 from service._errors import StoreError
 from service.engine import SnapshotError, WyNDAObserver
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "PlantRecord", "Store"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "EncodedRow", "PlantRecord",
+           "Store"]
 
 APPLICATION_ID: Final = 0x57594E44  # "WYND"
 SCHEMA_VERSION: Final = 2
@@ -88,7 +89,9 @@ _SELECT: Final = (
 )
 _FORMATS: Final = ("msgpack", "json")
 
-_Row = tuple[str, str, int, int | None, str, bytes, str, float, bytes | None]
+# One plant as `save` writes it: id, spec JSON, epoch, last seq, counters JSON, observer blob,
+# format, saved-at time, drift blob.
+EncodedRow = tuple[str, str, int, int | None, str, bytes, str, float, bytes | None]
 
 
 # --- records ---------------------------------------------------------------------------------
@@ -234,7 +237,7 @@ def _plausible_header(header: bytes) -> bool:
 class EncodedRecords:
     """PlantRecords encoded for `Store.save_encoded` (made by `Store.encode`)."""
 
-    rows: list[_Row]
+    rows: list[EncodedRow]
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -501,7 +504,7 @@ class Store:
         """
         packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
         saved_at = time.time()
-        rows: list[_Row] = []
+        rows: list[EncodedRow] = []
         spec_texts: dict[int, str] = {}  # a fleet shares spec objects: encode each once
         for index, record in enumerate(records):
             if not isinstance(record, PlantRecord):

@@ -1029,6 +1029,24 @@ def step_bank(  # pragma: no cover - compiled
 
 
 @_jit
+def _step_round_range(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
+    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+    bounds: np.ndarray, first: int, last: int,
+) -> None:
+    """Rounds first … last-1 in order (rows bounds[r]:bounds[r+1] are round r), with one
+    workspace for all of them."""
+    width = min(BLOCK, max(bounds[last] - bounds[first], 1))
+    X, C, O, Yb, Pb, T, st = _workspace(
+        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+    )
+    for r in range(first, last):
+        a, b = bounds[r], bounds[r + 1]
+        _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
+                   status[a:b], X, C, O, Yb, Pb, T, st)
+
+
+@_jit
 def step_bank_rounds(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
     Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
@@ -1037,14 +1055,8 @@ def step_bank_rounds(  # pragma: no cover - compiled
     """`step_bank` over consecutive rounds: rows bounds[r]:bounds[r+1] form round r, whose
     slots are distinct; round r+1 sees the states round r committed. One call instead of one
     per round (a plant with K samples in a micro-batch needs K rounds)."""
-    width = min(BLOCK, max(slots.shape[0], 1))
-    X, C, O, Yb, Pb, T, st = _workspace(
-        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
-    )
-    for r in range(bounds.shape[0] - 1):
-        a, b = bounds[r], bounds[r + 1]
-        _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
-                   status[a:b], X, C, O, Yb, Pb, T, st)
+    _step_round_range(n, p, off, states, cfgs, slots, Y, Psi, outs, status, n_scratch, bounds,
+                      0, bounds.shape[0] - 1)
 
 
 @_jit_parallel
@@ -1057,17 +1069,9 @@ def step_bank_parts(  # pragma: no cover - compiled
     rounds parts[q]:parts[q+1] are part q's, and no plant appears in two parts, so each part
     steps its rounds in order on a thread of its own."""
     for q in nb.prange(parts.shape[0] - 1):
-        first, last = parts[q], parts[q + 1]
-        if last <= first:
-            continue
-        width = min(BLOCK, max(bounds[last] - bounds[first], 1))
-        X, C, O, Yb, Pb, T, st = _workspace(
-            n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
-        )
-        for r in range(first, last):
-            a, b = bounds[r], bounds[r + 1]
-            _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
-                       status[a:b], X, C, O, Yb, Pb, T, st)
+        if parts[q + 1] > parts[q]:
+            _step_round_range(n, p, off, states, cfgs, slots, Y, Psi, outs, status, n_scratch,
+                              bounds, parts[q], parts[q + 1])
 
 
 @_jit
