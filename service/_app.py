@@ -100,6 +100,7 @@ _STOP: Final = object()
 _REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
+_WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
 # The worker encodes a periodic checkpoint between micro-batches (see `_encode_some`): in
 # steps of this many plants, for at least _ENCODE_MIN_S a loop and at least _ENCODE_SHARE of
 # the time its micro-batch took (a 10⁴-plant checkpoint is ≈ 0.5 s of encoding).
@@ -226,9 +227,10 @@ class WyndaService:
         # one per plant.
         self._save_soon = False
         self._writer_busy = False  # the writer is on a job (a checkpoint's slice, a deletion)
-        # The periodic checkpoint the worker is encoding, and the index of its next plant;
-        # encoded rows wait in `_encoded` until a transaction's worth is ready.
-        self._encoding: tuple[Checkpoint, int] | None = None
+        # The plants of the periodic checkpoint the worker is saving, and the index of the
+        # next one to copy and encode; encoded rows wait in `_encoded` until a transaction's
+        # worth is ready.
+        self._saving: tuple[list[str], int] | None = None
         self._encoded: list[EncodedRow] = []
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
@@ -552,7 +554,7 @@ class WyndaService:
                 else:
                     self._worker_idle.set()
                     self._pull()  # (what arrived before the doorbell could listen)
-                    if not self._queue and self._encoding is None:
+                    if not self._queue and not self._may_encode():
                         self._wake.wait(wait)
                     self._wake.clear()
                     self._worker_idle.clear()
@@ -577,16 +579,16 @@ class WyndaService:
                     self._save_soon = False
                     changed = [pid for pid in self.fleet.dirty if pid in self.fleet]
                     self._writes.put(self.fleet.checkpoint(plant_ids=changed))
-            if now >= checkpoint_due and self._encoding is None and not self._writer_busy:
+            if now >= checkpoint_due and self._saving is None and not self._writer_busy:
                 # (while the previous one is still being encoded or written, plants stay
                 # dirty: the next checkpoint takes them, so checkpoints never pile up)
                 checkpoint_due = now + s.snapshot_interval_s
                 full, self._full_checkpoint = self._full_checkpoint, False
                 with self._lock:
-                    checkpoint = self.fleet.checkpoint(dirty_only=not full)
-                if len(checkpoint):
-                    self._encoding = (checkpoint, 0)
-            if self._encoding is not None:
+                    due = self.fleet.take_dirty(every=full)
+                if due:
+                    self._saving = (due, 0)
+            if self._saving is not None:
                 self._encode_some(max(_ENCODE_MIN_S,
                                       _ENCODE_SHARE * (time.perf_counter() - began)))
             if now >= log_due:
@@ -713,9 +715,20 @@ class WyndaService:
 
     # --- persistence ------------------------------------------------------------------------
 
+    def _may_encode(self) -> bool:
+        """A periodic checkpoint is being saved and the writer is not behind with it."""
+        return self._saving is not None and self._writes.qsize() < _WRITES_AHEAD
+
     def _encode_some(self, budget_s: float) -> None:
-        """Worker: encode the next plants of the periodic checkpoint for about `budget_s`, and
-        hand the writer a transaction's worth (`_WRITE_SLICE` plants) at a time.
+        """Worker: copy and encode the next plants of the periodic checkpoint for about
+        `budget_s`, and hand the writer a transaction's worth (`_WRITE_SLICE` plants) at a
+        time.
+
+        A few plants at a time (`_ENCODE_STEP`), each piece copied under the lock just before
+        it is encoded: a checkpoint then never holds more than a few transactions' worth of
+        copies and encoded rows (a copy of every dirty row up front was ≈ 2 kB a plant, 20 MB
+        of RSS at 10⁴ plants for the second it took). Each plant is saved as it was at its
+        piece's copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
         Encoding is Python work under the GIL (≈ 50 µs a plant). On the writer thread it
         competed with the worker for the GIL: every time the worker released it (a compiled
@@ -723,25 +736,28 @@ class WyndaService:
         checkpoint slowed the worker several-fold for a second and put its stall in the
         latency tail. Done here in short steps there is no contention; the writer is left
         with SQLite itself, which runs without the GIL."""
-        assert self._encoding is not None
         assert self._store is not None
-        checkpoint, start = self._encoding
+        if self._saving is None or not self._may_encode():
+            return
+        due, start = self._saving
         deadline = time.perf_counter() + budget_s
         try:
-            while start < len(checkpoint) and time.perf_counter() < deadline:
-                stop = min(start + _ENCODE_STEP, len(checkpoint))
-                self._encoded += self._store.encode(checkpoint.slice(start, stop)
-                                                    .records()).rows
+            while start < len(due) and time.perf_counter() < deadline:
+                stop = min(start + _ENCODE_STEP, len(due))
+                with self._lock:  # (plants unregistered since `take_dirty` are skipped)
+                    piece = self.fleet.checkpoint(
+                        plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
+                self._encoded += self._store.encode(piece.records()).rows
                 start = stop
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
             log.exception("encoding a checkpoint failed: the next checkpoint saves every "
                           "plant")
             self._full_checkpoint = True
-            self._encoding, self._encoded = None, []
+            self._saving, self._encoded = None, []
             return
-        done = start >= len(checkpoint)
-        self._encoding = None if done else (checkpoint, start)
-        if done or len(self._encoded) >= _WRITE_SLICE:
+        done = start >= len(due)
+        self._saving = None if done else (due, start)
+        if (done and self._encoded) or len(self._encoded) >= _WRITE_SLICE:
             self._writes.put(EncodedRecords(self._encoded))
             self._encoded = []
 

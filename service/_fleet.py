@@ -438,8 +438,8 @@ class _Rows:
 
 @dataclass(frozen=True, slots=True)
 class _GroupCopy:
-    """A shape group's bank and per-slot counters copied at one instant (memcpy only), or
-    the same for a single plant (slot 0)."""
+    """A shape group's bank and per-slot counters copied at one instant (memcpy only): every
+    slot, or the chosen slots only (slot i of the copy is ``slots[i]``)."""
 
     bank: ObserverBank
     drift: DriftBank
@@ -450,21 +450,17 @@ class _GroupCopy:
     awaiting_x0: np.ndarray
 
     @classmethod
-    def of(cls, group: _Group, slot: int | None = None) -> _GroupCopy:
-        if slot is None:  # slots up to the highest occupied one (capacity doubles)
+    def of(cls, group: _Group, slots: Sequence[int] | None = None) -> _GroupCopy:
+        if slots is None:  # slots up to the highest occupied one (capacity doubles)
             upto = max(group.plants, default=0) + 1
             return cls(group.bank.copy(upto), group.drift.copy(upto),
                        group.last_seq[:upto].copy(), group.applied[:upto].copy(),
                        group.duplicates[:upto].copy(), group.gaps[:upto].copy(),
                        group.awaiting_x0[:upto].copy())
-        bank = ObserverBank(group.n, group.p, capacity=1)
-        bank.add(group.bank.get(slot))
-        drift = DriftBank(group.n, group.p, 1)
-        drift.restore(0, group.drift.snapshot(slot))
-        rows = slice(slot, slot + 1)
-        return cls(bank, drift, group.last_seq[rows].copy(), group.applied[rows].copy(),
-                   group.duplicates[rows].copy(), group.gaps[rows].copy(),
-                   group.awaiting_x0[rows].copy())
+        rows = np.asarray(slots, dtype=np.int64)  # (indexing with an array copies)
+        return cls(group.bank.take(slots), group.drift.take(slots), group.last_seq[rows],
+                   group.applied[rows], group.duplicates[rows], group.gaps[rows],
+                   group.awaiting_x0[rows])
 
 
 class _Entry(NamedTuple):  # a tuple: thousands are made under the service's lock
@@ -610,7 +606,7 @@ class Fleet:
         self._psi_next = 0
         self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
         self._specs: dict[bytes, _SharedSpec] = {}
-        self.dirty: set[str] = set()  # plants changed since the last `records(dirty_only=True)`
+        self.dirty: set[str] = set()  # registry changes since the last `take_dirty`
         self.reorder_window = float(reorder_window_s)
         self.reorder_max_samples = int(reorder_max_samples)
         self.reorder_max_bytes = int(reorder_max_bytes)
@@ -844,42 +840,61 @@ class Fleet:
 
     # --- persistence ------------------------------------------------------------------------
 
-    def checkpoint(self, *, dirty_only: bool = False, plant_ids: Sequence[str] | None = None
-                   ) -> Checkpoint:
-        """A consistent copy of every plant (or of those changed since the last checkpoint,
-        or of `plant_ids` only), cheap enough to take under the service's lock: banks are
-        copied as arrays (a few plants: just their observers), and the PlantRecords are built
-        later, outside the lock, by `Checkpoint.records`."""
-        if plant_ids is not None:
-            chosen = [self.get(plant_id) for plant_id in plant_ids]
-            for one in chosen:
-                self.dirty.discard(one.plant_id)
-                one.group.dirty[one.slot] = False
-            return Checkpoint([_Entry(one.plant_id, one.spec, one.epoch, one.rejected,
-                                      one.format, _GroupCopy.of(one.group, one.slot), 0,
-                                      one.alerts)
-                               for one in chosen])
+    def take_dirty(self, *, every: bool = False) -> list[str]:
+        """The plants changed since they were last checkpointed (stepped, registered, reset,
+        rejected a sample), or `every` plant; their flags are cleared, so the caller must save
+        them — with `checkpoint(plant_ids=…)`, in pieces if it likes: a plant that changes
+        before its piece is copied is copied as it is then, and one that changes after is
+        flagged again for the next checkpoint."""
         for plant_id in self.dirty:  # registry changes join the stepped plants' flags
             plant = self.plants.get(plant_id)
             if plant is not None:
                 plant.group.dirty[plant.slot] = True
         self.dirty.clear()
-        entries: list[_Entry] = []
+        chosen: list[str] = []
         for group in self.groups.values():
             plants = group.plants
-            slots: list[int] = (np.flatnonzero(group.dirty).tolist() if dirty_only
-                                else list(plants))
+            slots = list(plants) if every else np.flatnonzero(group.dirty).tolist()
             group.dirty[:] = False
-            if not slots:
-                continue
-            copy = _GroupCopy.of(group)
-            for slot in slots:
-                plant = plants.get(slot)
-                if plant is not None:
-                    entries.append(_Entry(plant.plant_id, plant.spec, plant.epoch,
-                                          plant.rejected, plant.format, copy, slot,
-                                          plant.alerts))
+            chosen += [plants[slot].plant_id for slot in slots if slot in plants]
+        return chosen
+
+    def checkpoint(self, *, dirty_only: bool = False, plant_ids: Sequence[str] | None = None
+                   ) -> Checkpoint:
+        """A consistent copy of every plant (or of those changed since the last checkpoint,
+        or of `plant_ids` only, whose flags it clears), cheap enough to take under the
+        service's lock: bank rows are copied as arrays, and the PlantRecords are built later,
+        outside the lock, by `Checkpoint.records`.
+
+        Raises:
+            UnknownPlantError: a plant id that is not registered.
+        """
+        if dirty_only:
+            plant_ids = self.take_dirty()
+        entries: list[_Entry] = []
+        if plant_ids is None:
+            for group in self.groups.values():
+                group.dirty[:] = False
+                copy = _GroupCopy.of(group)
+                entries += [self._entry(plant, copy, slot)
+                            for slot, plant in group.plants.items()]
+            self.dirty.clear()
+            return Checkpoint(entries)
+        by_group: dict[tuple[int, int], list[Plant]] = {}
+        for plant_id in plant_ids:
+            plant = self.get(plant_id)
+            self.dirty.discard(plant_id)
+            plant.group.dirty[plant.slot] = False
+            by_group.setdefault((plant.spec.n, plant.spec.p), []).append(plant)
+        for chosen in by_group.values():
+            copy = _GroupCopy.of(chosen[0].group, [plant.slot for plant in chosen])
+            entries += [self._entry(plant, copy, i) for i, plant in enumerate(chosen)]
         return Checkpoint(entries)
+
+    @staticmethod
+    def _entry(plant: Plant, copy: _GroupCopy, slot: int) -> _Entry:
+        return _Entry(plant.plant_id, plant.spec, plant.epoch, plant.rejected, plant.format,
+                      copy, slot, plant.alerts)
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""

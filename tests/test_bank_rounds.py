@@ -332,6 +332,29 @@ def test_copy_of_the_first_rows_holds_those_plants_only() -> None:
     assert state_bytes(twin) == {slot: state_bytes(bank)[slot] for slot in twin}
 
 
+def test_take_holds_the_chosen_plants_in_that_order() -> None:
+    """take(slots) (what a checkpoint of a few plants copies): slot i holds the plant of
+    slots[i], bit-identical, and steps like it; the bank is untouched; a free slot is
+    refused."""
+    bank, _, slots = twin_banks(6)
+    S, Y, Psi, bounds = rounds_data(slots, (6, 2), seed=41)
+    bank.step_rounds(S, Y, Psi, bounds)
+    bank.remove(slots[2])
+    chosen = [slots[4], slots[0], slots[5]]
+    twin = bank.take(chosen)
+    assert twin.capacity == 3
+    assert list(twin) == [0, 1, 2]
+    at_copy = state_bytes(bank)
+    assert state_bytes(twin) == {i: at_copy[slot] for i, slot in enumerate(chosen)}
+    S2, Y2, Psi2, b2 = rounds_data([0, 1, 2], (3,), seed=42)
+    assert twin.step_rounds(S2, Y2, Psi2, b2).ok.all()
+    assert state_bytes(bank) == at_copy
+    bank.step_rounds(np.asarray(chosen)[S2], Y2, Psi2, b2)
+    assert state_bytes(twin) == {i: state_bytes(bank)[slot] for i, slot in enumerate(chosen)}
+    with pytest.raises(InvalidArgumentError, match="slots\\[1\\]"):
+        bank.take([slots[0], slots[2]])
+
+
 def test_snapshot_of_a_slot_equals_the_observers_snapshot() -> None:
     """`bank.snapshot(slot)` is `bank.get(slot).snapshot()`: same keys, types and bits, and
     it restores to an observer that steps bit-identically."""

@@ -211,6 +211,25 @@ def test_fit_grows_and_keeps_state(drift_traj: Trajectory) -> None:
     assert fleet.drift.config(63) is None
 
 
+def test_take_copies_the_chosen_detectors_only(drift_traj: Trajectory) -> None:
+    """take(slots): slot i of the copy is slots[i] bit for bit, the saved λθ of a plant in
+    its lowered hold included; the copy is independent of the bank."""
+    fleet = Fleet([drift_traj, drift_traj],
+                  DriftConfig(action="lower_lambda", hold=10_000, lambda_low=0.99))
+    fleet.run(3200)  # both plants alarmed: λθ lowered and the original saved
+    first, second = (int(slot) for slot in fleet.slots)
+    twin = fleet.drift.take([second, first])
+    assert twin.capacity == 2
+    assert plain(twin.snapshot(0)) == plain(fleet.drift.snapshot(second))
+    assert plain(twin.snapshot(1)) == plain(fleet.drift.snapshot(first))
+    assert twin.snapshot(0)["saved_lambda"] == 0.999
+    before = plain(fleet.drift.snapshot(first))
+    twin.clear(1)
+    assert plain(fleet.drift.snapshot(first)) == before
+    with pytest.raises(InvalidArgumentError, match="slot"):
+        fleet.drift.take([fleet.drift.capacity])
+
+
 # --- acceptance: the drifting MSD --------------------------------------------------------------
 
 

@@ -35,6 +35,7 @@ from service._fleet import (
     SpecConflictError,
     UnknownPlantError,
 )
+from service._store import PlantRecord, Store
 from service.engine import ObserverState, WyNDAObserver
 
 Msg = tuple[str, bytes, str]
@@ -813,6 +814,39 @@ def test_checkpoint_dirty_only() -> None:
     fleet.unregister("new")
     fleet.ingest([b.sample(7)], now=0.0)
     assert dirty() == ["b"]
+
+
+def snap_record(record: PlantRecord) -> tuple[Any, ...]:
+    """A record as the store would write it, bit for bit (without the time it was saved)."""
+    row = Store.encode([record]).rows[0]
+    return row[:7] + row[8:]
+
+
+def test_checkpoint_in_pieces_after_take_dirty() -> None:
+    """take_dirty then checkpoint(plant_ids=…) piece by piece (the service's periodic
+    checkpoint): the pieces' records equal one checkpoint's; a plant stepped before its piece
+    is copied is saved with that step and not flagged again, one stepped after its piece is
+    flagged for the next checkpoint; take_dirty(every=True) names every plant."""
+    fleet, streams, specs = _busy_fleet()
+    a, b, _, lib = streams
+    due = fleet.take_dirty()
+    assert sorted(due) == sorted(specs)
+    assert fleet.take_dirty() == []
+    first = fleet.checkpoint(plant_ids=[pid for pid in due if pid != "a"])
+    fleet.ingest([a.sample(7), b.sample(7)], now=0.0)  # a: not yet copied; b: already was
+    rest = fleet.checkpoint(plant_ids=["a"])
+    pieces = {r.plant_id: r for r in first.records() + rest.records()}
+    assert pieces["a"].last_seq == fleet.model("a").last_seq  # with the step of sample 7
+    assert pieces["b"].last_seq == fleet.model("b").last_seq - 1
+    assert fleet.take_dirty() == ["b"]
+    whole = {r.plant_id: r for r in fleet.checkpoint().records()}
+    for pid in specs:
+        if pid != "b":
+            assert snap_record(pieces[pid]) == snap_record(whole[pid]), pid
+    assert sorted(fleet.take_dirty(every=True)) == sorted(specs)
+    fleet.ingest([lib.sample(9)], now=0.0)
+    with pytest.raises(UnknownPlantError):
+        fleet.checkpoint(plant_ids=["lib", "nobody"])
 
 
 def test_checkpoint_dirty_only_after_duplicates() -> None:

@@ -213,13 +213,31 @@ class ObserverBank:
         copy at leisure). `rows`: copy slots 0 … rows-1 only (the copy's capacity); a checkpoint
         needs no more than the highest occupied slot, and a bank's capacity doubles."""
         rows = self.capacity if rows is None else min(check_count(rows, "rows"), self.capacity)
+        return self._twin(self._states[:rows].copy(), self._configs[:rows].copy(),
+                          self._occupied[:rows].copy(), [slot for slot in self._free
+                                                         if slot < rows])
+
+    def take(self, slots: Sequence[int] | np.ndarray) -> ObserverBank:
+        """An independent bank of the plants in `slots` only: its slot i holds a copy of the
+        plant in ``slots[i]``. What a checkpoint copies when it saves a few plants at a time
+        (their rows, not the bank).
+
+        Raises:
+            InvalidArgumentError: a slot that is not occupied.
+        """
+        for i, slot in enumerate(slots):
+            self._check_slot(slot, f"slots[{i}]")
+        rows = np.asarray(slots, dtype=np.int64)
+        return self._twin(self._states[rows], self._configs[rows],
+                          np.ones(rows.shape[0], dtype=bool), [])
+
+    def _twin(self, states: np.ndarray, configs: np.ndarray, occupied: np.ndarray,
+              free: list[int]) -> ObserverBank:
         twin = ObserverBank.__new__(ObserverBank)
         twin._layout, twin._offsets = self._layout, self._offsets
         twin._output_blocks = self._output_blocks
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
-        twin._states, twin._configs = self._states[:rows].copy(), self._configs[:rows].copy()
-        twin._occupied = self._occupied[:rows].copy()
-        twin._free = [slot for slot in self._free if slot < rows]
+        twin._states, twin._configs, twin._occupied, twin._free = states, configs, occupied, free
         return twin
 
     def step_rounds(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray,

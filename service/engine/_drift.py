@@ -72,7 +72,7 @@ the config row (18 floats).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
@@ -751,13 +751,28 @@ class DriftBank:
         """An independent copy (arrays copied, one memcpy each): what a checkpoint takes under
         the service's lock before serialising outside it. `rows`: slots 0 … rows-1 only."""
         rows = self.capacity if rows is None else min(check_count(rows, "rows"), self.capacity)
+        return self._twin(self._states[:rows].copy(), self._cfgs[:rows].copy(),
+                          self._configs[:rows],
+                          {slot: value for slot, value in self._saved_lambda.items()
+                           if slot < rows})
+
+    def take(self, slots: Sequence[int] | np.ndarray) -> DriftBank:
+        """An independent bank of the detectors in `slots` only: its slot i holds a copy of
+        slot ``slots[i]`` (a checkpoint of a few plants copies their rows, not the bank)."""
+        chosen = [self._slot(slot) for slot in slots]
+        rows = np.asarray(chosen, dtype=np.int64)
+        return self._twin(self._states[rows], self._cfgs[rows],
+                          [self._configs[slot] for slot in chosen],
+                          {i: self._saved_lambda[slot] for i, slot in enumerate(chosen)
+                           if slot in self._saved_lambda})
+
+    def _twin(self, states: np.ndarray, cfgs: np.ndarray, configs: list[DriftConfig | None],
+              saved_lambda: dict[int, float]) -> DriftBank:
         clone = DriftBank.__new__(DriftBank)
         clone._n, clone._p, clone._size = self._n, self._p, self._size
-        clone._states = self._states[:rows].copy()
-        clone._cfgs = self._cfgs[:rows].copy()
-        clone._configs = self._configs[:rows]  # DriftConfig is frozen: sharing is safe
-        clone._saved_lambda = {slot: value for slot, value in self._saved_lambda.items()
-                               if slot < rows}
+        clone._states, clone._cfgs = states, cfgs
+        clone._configs = configs  # DriftConfig is frozen: sharing is safe
+        clone._saved_lambda = saved_lambda
         return clone
 
     def snapshot(self, slot: int) -> dict[str, Any]:
