@@ -11,17 +11,17 @@ command per stdin line, answering with JSON event lines on stdout (`_service_com
 exits on ``{"cmd": "quit"}`` or when stdin closes (the orchestrator died), so no role outlives
 the benchmark. Diagnostics go to stderr, which the orchestrator writes to a log file.
 
-* ``raw-sub``: a router with one wildcard subscriber on ``wynda/@v1/sample/*`` whose
+* ``raw-sub``: a router with one wildcard subscriber on ``wynda/@v1/sample/plant/*`` whose
   callback only counts and stamps the first/last arrival (time.monotonic, which is system-wide
   on Linux, so the orchestrator can compare it with the other processes' stamps).
-* ``raw-queryable``: a router whose wildcard queryable on ``…/model/*`` replies a fixed
+* ``raw-queryable``: a router whose wildcard queryable on ``…/model/plant/*`` replies a fixed
   payload (a real ModelSnapshot's bytes, fetched from the service by the orchestrator).
 * ``pub``: the devices: a client with one declared publisher per plant key (BLOCK congestion
   control), or with ``--undeclared`` plain ``session.put`` calls (BLOCK). It pre-encodes a
   job's payloads, reports ``prepared``, sends on ``go`` and reports ``done`` with the monotonic
   times of its first and last put. Each job carries every plant's next seq. The paced job
   stamps ``t = time.time()`` at send.
-* ``params-sub``: a client subscribed to ``…/params/*``; the callback only stores
+* ``params-sub``: a client subscribed to ``…/params/plant/*``; the callback only stores
   (time.time(), payload); decoding and the latency statistics happen on ``report``.
 * ``getter``: two client sessions (service and raw queryable); sequential gets in alternating
   blocks, so that both targets see the same machine noise.

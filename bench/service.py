@@ -18,14 +18,15 @@ Device modes. The target scenario has the devices use *declared* publishers (one
 key, BLOCK). The ingest, latency and batch measurements are also run with devices that call
 ``session.put`` (BLOCK) without declaring publishers: a router holding thousands of declared
 publishers routes other keys more slowly (with plant-first keys this had cost ≈ 2–3 ms per
-ParamUpdate at 10⁴ plants; the topic-first key space brought it to ≈ 30 µs), and the second
-mode keeps that cost apart from the service's own. Each mode has its own raw baseline with the
-same publisher program and the same N, runs and batches. The session.put mode runs first.
+ParamUpdate at 10⁴ plants, with ``params/<id>`` 30–42 µs, with ``params/plant/<id>`` 7 µs;
+docs/ARCHITECTURE.md), and the second mode keeps that cost apart from the service's own. Each
+mode has its own raw baseline with the same publisher program and the same N, runs and
+batches. The session.put mode runs first.
 
 What is measured, per device mode:
 
 1. Raw baseline: a raw zenoh-python router process with one wildcard subscriber on
-   ``wynda/@v1/sample/*`` whose callback only counts, and the publisher process putting
+   ``wynda/@v1/sample/plant/*`` whose callback only counts, and the publisher process putting
    N single messages round-robin over the plant keys. The payloads are the very Sample bytes
    of (2). Rate = (N - 1) / (last - first arrival), stamped in the subscriber.
 2. Service ingest of single Samples over the registered (2, 6) plants (Ψ sent by the device):
@@ -39,7 +40,7 @@ What is measured, per device mode:
 3. SampleBatches of 100 samples to 1,000 of the plants: samples applied per second,
    end-to-end (a batch run is only a few micro-batches, too few steps for a slope).
 4. Latency: the publisher paces single Samples at half the rate of (2) round-robin over all
-   plants, with ``t = time.time()`` at send; a subscriber process on ``…/params/*``
+   plants, with ``t = time.time()`` at send; a subscriber process on ``…/params/plant/*``
    records time.time() - update.t for every ParamUpdate (default schedule: every 10th sample,
    at most 20 Hz per plant). p50 / p99 / max. Before the phase, plant i gets i % 10 untimed
    extra samples, so that the plants' publish schedules are staggered as in a fleet whose
@@ -48,7 +49,7 @@ What is measured, per device mode:
 
 Independent of the mode (measured with no device connected):
 
-5. Model get: p50 round trip of sequential ``get(…/model/<id>)`` against the service vs
+5. Model get: p50 round trip of sequential ``get(…/model/plant/<id>)`` against the service vs
    a raw queryable process replying a payload of the same bytes (a real ModelSnapshot), from
    one getter process with a client session to each, in alternating blocks after a warm-up.
 6. Memory: the service's VmRSS (/proc/<pid>/status) with 0 plants, after 1 plant and one

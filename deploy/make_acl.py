@@ -15,7 +15,7 @@ allowed on both, so every rule comes as a pair: a device's ``put`` on its sample
 ingress rule of the device and an egress rule of the service; a ``query`` on ``register`` is
 ingress for the device and egress for the service, and the ``reply`` the other way round.
 A rule's key expression must *include* the message's key expression (a rule on
-``wynda/@v1/sample/*`` covers the service subscribing to ``wynda/@v1/sample/*``
+``wynda/@v1/sample/plant/*`` covers the service subscribing to ``wynda/@v1/sample/plant/*``
 and any one plant's samples; a rule on one plant's key does not cover a wildcard).
 
 ``@adv`` keys: devices publish through Zenoh's advanced publisher (a sample cache, sequence
@@ -36,6 +36,7 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 PREFIX = "wynda/@v1"
+PLANT = "plant"  # the chunk between a per-plant key's topic and its plant id
 SERVICE_USER = "wynda-service"
 OPERATOR_USER = "wynda-operator"
 _PLANT_ID = re.compile(r"[A-Za-z0-9_.-]{1,128}")
@@ -49,18 +50,18 @@ def _rule(rule_id: str, messages: Sequence[str], flow: str, key_exprs: Sequence[
 
 
 def _plant(plant: str, *topics: str) -> list[str]:
-    """One plant's keys (or every plant's, with ``*``): ``<topic>/<id>``, with the control
-    verb before the id (``control/<verb>/<id>``) and the advanced publisher's entities after
-    it (``sample/<id>/@adv/**``)."""
+    """One plant's keys (or every plant's, with ``*``): ``<topic>/plant/<id>``, with the
+    control verb in place of ``plant`` (``control/<verb>/<id>``) and the advanced publisher's
+    entities after the id (``sample/plant/<id>/@adv/**``)."""
     out = []
     for topic in topics:
         head, _, rest = topic.partition("/")
         if head == "control":
             out.append(f"{PREFIX}/control/{rest}/{plant}")
         elif rest:
-            out.append(f"{PREFIX}/{head}/{plant}/{rest}")
+            out.append(f"{PREFIX}/{head}/{PLANT}/{plant}/{rest}")
         else:
-            out.append(f"{PREFIX}/{head}/{plant}")
+            out.append(f"{PREFIX}/{head}/{PLANT}/{plant}")
     return out
 
 
@@ -106,7 +107,7 @@ def device_readiness_rules() -> list[Rule]:
 
 def device_shared_rules() -> list[Rule]:
     """Shared by all devices and required: the router tells a device's session which
-    subscribers match its publisher (the service's ``wynda/@v1/sample/*``), and a
+    subscribers match its publisher (the service's ``wynda/@v1/sample/plant/*``), and a
     client session drops a declared publisher's puts while it knows of no matching
     subscriber. Without this egress rule a device's ``session.put`` still arrives, but every
     put through ``declare_publisher`` / an advanced publisher (what ``WyndaClient`` uses) is

@@ -4,28 +4,39 @@ Every key starts with ``wynda/@v1``. The version is a *verbatim* chunk (it begin
 a Zenoh wildcard such as ``wynda/*/sample/**`` never matches it and a future ``@v2`` service can
 share a router without ever seeing v1 traffic.
 
-======================================  =====================  ==========================
-key                                     who                    primitive
-======================================  =====================  ==========================
-``wynda/@v1/sample/<id>``               device → service       put: Sample or SampleBatch
-``wynda/@v1/register/<id>``             client → service       get with a PlantSpec
-``wynda/@v1/params/<id>``               service → anyone       put: ParamUpdate
-``wynda/@v1/alert/<id>``                service → anyone       put: DriftAlert
-``wynda/@v1/error/<id>``                service → device       put: ErrorReport
-``wynda/@v1/model/<id>``                anyone → service       get: ModelSnapshot
-``wynda/@v1/control/<verb>/<id>``       operator → service     get: ControlReply
-``wynda/@v1/service/<zid>/stats``       anyone → service       get: ServiceStats
-``wynda/@v1/live/service/<zid>``        service                liveliness token
-======================================  =====================  ==========================
+==========================================  =====================  ==========================
+key                                         who                    primitive
+==========================================  =====================  ==========================
+``wynda/@v1/sample/plant/<id>``             device → service       put: Sample or SampleBatch
+``wynda/@v1/register/plant/<id>``           client → service       get with a PlantSpec
+``wynda/@v1/params/plant/<id>``             service → anyone       put: ParamUpdate
+``wynda/@v1/alert/plant/<id>``              service → anyone       put: DriftAlert
+``wynda/@v1/error/plant/<id>``              service → device       put: ErrorReport
+``wynda/@v1/model/plant/<id>``              anyone → service       get: ModelSnapshot
+``wynda/@v1/control/<verb>/<id>``           operator → service     get: ControlReply
+``wynda/@v1/service/<zid>/stats``           anyone → service       get: ServiceStats
+``wynda/@v1/live/service/<zid>``            service                liveliness token
+==========================================  =====================  ==========================
 
-Topic first, plant id last — for Zenoh's sake. A router keeps a node for every key a session
-declares (each device's AdvancedPublisher declares its sample key, a cache queryable and a
-token), and routing a put or get on a key that nobody declared walks the siblings of each level
-it descends through. With the plant id first (``plant/<id>/params``) the ten thousand device
-keys were siblings of every ParamUpdate's key, and each ParamUpdate cost the router ≈ 2.2 ms
-(zenoh 1.10, 5,000 declared device publishers); with the topic first the device keys sit under
-``sample/`` alone and a ParamUpdate costs ≈ 30 µs. Declaring the service's keys instead would
-cost ≈ 2 kB and, with devices connected, ≈ 7 ms per plant to declare.
+Topic first, then a constant chunk (``plant``, or the control verb), then the plant id — for
+Zenoh's sake. A router keeps a node for every key a session declares (each device's
+AdvancedPublisher declares its sample key, a cache queryable and a token), and routing a put or
+get on a key that nobody declared (every ParamUpdate, alert, error report and query) walks the
+key tree: at each level it descends through it visits every child node, and at a child that
+does not match it still loops over that child's own children (zenoh 1.10,
+``Resource::get_matches``). So the level holding ten thousand device keys must not be a direct
+child of a level that other keys pass through:
+
+* plant id first (``plant/<id>/params``): the device keys were siblings of every ParamUpdate's
+  key; a ParamUpdate cost the router ≈ 2.2 ms (5,000 declared device publishers);
+* topic, then id (``params/<id>``): the device keys were the children of ``sample``, a sibling
+  visited on every service key; ≈ 30–40 µs per ParamUpdate at 10⁴ declared publishers, 64 µs
+  with advanced publishers (measured with perf: two thirds of the router's CPU in
+  ``get_matches``);
+* topic, ``plant``, id: ``sample`` has one child; 7 µs (9 µs with advanced publishers).
+
+Declaring the service's keys instead would cost ≈ 1.3–2 kB each and did not make the route
+cheaper (docs/ARCHITECTURE.md has the measurements).
 
 A plant id is exactly one key chunk of 1–128 characters from ``[A-Za-z0-9_.-]``: no ``/``,
 no Zenoh wildcard or verbatim characters (``*``, ``$``, ``@``, ``?``, ``#``), nothing that
@@ -43,6 +54,7 @@ from schemas.errors import InvalidArgumentError
 
 __all__ = [
     "CONTROL_VERBS",
+    "PLANT_CHUNK",
     "PLANT_ID_PATTERN",
     "PREFIX",
     "KeyKind",
@@ -53,6 +65,7 @@ __all__ = [
     "liveliness_key",
     "parse_key",
     "plant_key",
+    "plant_key_head",
     "plant_wildcard",
     "service_wildcard",
     "stats_key",
@@ -60,6 +73,8 @@ __all__ = [
 ]
 
 PREFIX: Final = "wynda/@v1"
+#: The constant chunk between a per-plant key's topic and its plant id (see the module docstring).
+PLANT_CHUNK: Final = "plant"
 PLANT_ID_PATTERN: Final = re.compile(r"[A-Za-z0-9_.-]{1,128}")
 # A Zenoh id printed as hex (1–32 hex digits, as zenoh-python's str(ZenohId) gives).
 _ZID_PATTERN: Final = re.compile(r"[0-9a-f]{1,32}")
@@ -67,7 +82,7 @@ _PLANT_ID_EXPECTED: Final = "a plant id of 1-128 characters from [A-Za-z0-9_.-]"
 
 
 class PlantTopic(StrEnum):
-    """The chunk before the plant id in a per-plant key."""
+    """What a per-plant key carries: its chunk after the prefix."""
 
     SAMPLE = "sample"
     REGISTER = "register"
@@ -123,8 +138,14 @@ def _as_topic(topic: PlantTopic | str) -> PlantTopic:
 
 
 def plant_key(plant_id: str, topic: PlantTopic | str) -> str:
-    """``wynda/@v1/<topic>/<id>``."""
-    return f"{PREFIX}/{_as_topic(topic).value}/{validate_plant_id(plant_id)}"
+    """``wynda/@v1/<topic>/plant/<id>``."""
+    return plant_key_head(topic) + validate_plant_id(plant_id)
+
+
+def plant_key_head(topic: PlantTopic | str) -> str:
+    """``wynda/@v1/<topic>/plant/``: every key of the topic is this followed by a plant id (for
+    slicing the id off a concrete key without parsing it)."""
+    return f"{PREFIX}/{_as_topic(topic).value}/{PLANT_CHUNK}/"
 
 
 def control_key(plant_id: str, verb: str) -> str:
@@ -140,7 +161,7 @@ def control_wildcard() -> str:
 
 
 def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
-    """A key expression over plants: ``wynda/@v1/<topic>/<pattern>``.
+    """A key expression over plants: ``wynda/@v1/<topic>/plant/<pattern>``.
 
     `pattern` is ``*`` (every plant), a plant id, or one chunk mixing id characters with ``*``
     (``motor-*``, written ``motor-$*`` in the key expression, Zenoh's spelling of a wildcard
@@ -154,7 +175,7 @@ def plant_wildcard(topic: PlantTopic | str, pattern: str = "*") -> str:
     if pattern != "*":
         # Zenoh spells a wildcard inside a chunk `$*` (a bare `*` must be the whole chunk).
         pattern = pattern.replace("*", "$*")
-    return f"{PREFIX}/{_as_topic(topic).value}/{pattern}"
+    return plant_key_head(topic) + pattern
 
 
 def stats_key(zid: str) -> str:
@@ -178,8 +199,8 @@ def parse_key(key: str) -> ParsedKey:
         raise InvalidArgumentError("key", f"a key under {PREFIX}/", repr(key)[:120])
     chunks = key[len(PREFIX) + 1 :].split("/")
     try:
-        if len(chunks) == 2 and chunks[0] in _TOPICS:
-            return ParsedKey(KeyKind.PLANT, validate_plant_id(chunks[1]), PlantTopic(chunks[0]))
+        if len(chunks) == 3 and chunks[0] in _TOPICS and chunks[1] == PLANT_CHUNK:
+            return ParsedKey(KeyKind.PLANT, validate_plant_id(chunks[2]), PlantTopic(chunks[0]))
         if chunks[0] == "control" and len(chunks) == 3:
             if chunks[1] not in CONTROL_VERBS:
                 raise ValueError(chunks[1])
@@ -191,6 +212,6 @@ def parse_key(key: str) -> ParsedKey:
     except (ValueError, InvalidArgumentError):
         pass
     raise InvalidArgumentError(
-        "key", "a wynda key (see schemas.keys: <topic>/<id>, control/<verb>/<id>, "
+        "key", "a wynda key (see schemas.keys: <topic>/plant/<id>, control/<verb>/<id>, "
         "service/<zid>/stats, live/service/<zid>)", repr(key)[:120]
     )

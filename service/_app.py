@@ -1,6 +1,6 @@
 """The Zenoh shell around the fleet: `WyndaService` and `serve`.
 
-    devices ─put …/sample/<id>─▶ advanced subscriber ─append─▶ ingest queue (bounded)
+    devices ─put …/sample/plant/<id>─▶ advanced subscriber ─append─▶ ingest queue (bounded)
                                                                        │
                   worker thread ◀─────────── drains micro-batches ─────┘
                      │  Fleet.ingest under the lock (decode, order, Ψ, bank rounds)
@@ -93,9 +93,9 @@ __all__ = ["WyndaService", "serve"]
 log = logging.getLogger("wynda.service")
 
 # The keys' fixed heads, for slicing the plant id off a concrete key without parsing it.
-_SAMPLE_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.SAMPLE.value}/"
-_PARAMS_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.PARAMS.value}/"
-_ALERT_HEAD: Final = f"{keys.PREFIX}/{PlantTopic.ALERT.value}/"
+_SAMPLE_HEAD: Final = keys.plant_key_head(PlantTopic.SAMPLE)
+_PARAMS_HEAD: Final = keys.plant_key_head(PlantTopic.PARAMS)
+_ALERT_HEAD: Final = keys.plant_key_head(PlantTopic.ALERT)
 _STOP: Final = object()
 _REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
@@ -136,8 +136,8 @@ def _reply_format(query: zenoh.Query) -> Format:
 
 
 def _plant_of(key: str, topic: PlantTopic) -> str:
-    """The plant id of a concrete ``wynda/@v1/<topic>/<id>`` key."""
-    return key[len(keys.PREFIX) + len(topic.value) + 2 :]
+    """The plant id of a concrete ``wynda/@v1/<topic>/plant/<id>`` key."""
+    return key[len(keys.plant_key_head(topic)) :]
 
 
 class _Counters:

@@ -39,7 +39,7 @@ from tests._live import free_port, wait_until
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 DEVICES = ["motor-7", "pump-3"]  # the example devices of deploy/zenohd.json5 and users.txt
-SAMPLE = "wynda/@v1/sample/{}"
+SAMPLE = "wynda/@v1/sample/plant/{}"
 WAIT = 10.0  # seconds any single wait may take
 
 
@@ -364,7 +364,7 @@ def test_only_the_service_publishes_params_and_alerts(
     an operator or the router; the service's do, and a device hears only its own plant's."""
     endpoint, local = router
     at_operator, at_router, at_device = Inbox(), Inbox(), Inbox()
-    outputs = [f"wynda/@v1/{topic}/{plant}" for plant in DEVICES
+    outputs = [f"wynda/@v1/{topic}/plant/{plant}" for plant in DEVICES
                for topic in ("params", "alert", "error")]
     with (zenoh.open(_identity("service", endpoint)) as service,
           zenoh.open(_identity("operator", endpoint)) as operator,
@@ -372,21 +372,21 @@ def test_only_the_service_publishes_params_and_alerts(
         at_service = Inbox()
         subscribers = [
             service.declare_subscriber(SAMPLE.format("*"), at_service),
-            *(operator.declare_subscriber(f"wynda/@v1/{topic}/*", at_operator)
+            *(operator.declare_subscriber(f"wynda/@v1/{topic}/plant/*", at_operator)
               for topic in ("params", "alert", "error")),
-            *(local.declare_subscriber(f"wynda/@v1/{topic}/*", at_router)
+            *(local.declare_subscriber(f"wynda/@v1/{topic}/plant/*", at_router)
               for topic in ("params", "alert", "error")),
-            device.declare_subscriber("wynda/@v1/params/motor-7", at_device),
-            device.declare_subscriber("wynda/@v1/params/pump-3", at_device),
+            device.declare_subscriber("wynda/@v1/params/plant/motor-7", at_device),
+            device.declare_subscriber("wynda/@v1/params/plant/pump-3", at_device),
         ]
 
         def delivered(payload: bytes) -> Callable[[], bool]:
             def check() -> bool:
-                service.put("wynda/@v1/params/pump-3", payload)
-                service.put("wynda/@v1/params/motor-7", payload)
-                return at_operator.has("wynda/@v1/params/motor-7", payload) and \
-                    at_device.has("wynda/@v1/params/motor-7", payload) and \
-                    at_router.has("wynda/@v1/params/motor-7", payload)
+                service.put("wynda/@v1/params/plant/pump-3", payload)
+                service.put("wynda/@v1/params/plant/motor-7", payload)
+                return at_operator.has("wynda/@v1/params/plant/motor-7", payload) and \
+                    at_device.has("wynda/@v1/params/plant/motor-7", payload) and \
+                    at_router.has("wynda/@v1/params/plant/motor-7", payload)
             return check
 
         # every subscriber is in place: the service's params reach them all
@@ -403,12 +403,12 @@ def test_only_the_service_publishes_params_and_alerts(
         for subscriber in subscribers:
             subscriber.undeclare()  # type: ignore[no-untyped-call]
     for inbox in (at_operator, at_router):
-        assert inbox.keys() == {"wynda/@v1/params/pump-3",
-                                "wynda/@v1/params/motor-7"}
-        assert not inbox.has("wynda/@v1/params/motor-7", b"forged")
+        assert inbox.keys() == {"wynda/@v1/params/plant/pump-3",
+                                "wynda/@v1/params/plant/motor-7"}
+        assert not inbox.has("wynda/@v1/params/plant/motor-7", b"forged")
     # the device's own session delivers its own put locally; the router never sends it
     # pump-3's params, although it declared a subscriber on them
-    assert not at_device.has("wynda/@v1/params/pump-3", b"service")
+    assert not at_device.has("wynda/@v1/params/plant/pump-3", b"service")
 
 
 def test_queries_reach_the_service_only_where_allowed(
@@ -424,21 +424,21 @@ def test_queries_reach_the_service_only_where_allowed(
     with (zenoh.open(_identity("service", endpoint)) as service,
           zenoh.open(_identity("operator", endpoint)) as operator,
           zenoh.open(_identity("device", endpoint)) as device):
-        queryables = [service.declare_queryable(f"wynda/@v1/{topic}/*", answer)
-                      for topic in ("register", "model", "control/*")]
-        register = "wynda/@v1/register/motor-7"
+        queryables = [service.declare_queryable(key, answer) for key in (
+            "wynda/@v1/register/plant/*", "wynda/@v1/model/plant/*", "wynda/@v1/control/*/*")]
+        register = "wynda/@v1/register/plant/motor-7"
         wait_until(lambda: _replies(device, register) == [b"answer"], "register answered",
                    WAIT)
-        assert _replies(device, "wynda/@v1/model/motor-7") == [b"answer"]
-        assert _replies(device, "wynda/@v1/register/pump-3") == []
-        assert _replies(device, "wynda/@v1/model/pump-3") == []
+        assert _replies(device, "wynda/@v1/model/plant/motor-7") == [b"answer"]
+        assert _replies(device, "wynda/@v1/register/plant/pump-3") == []
+        assert _replies(device, "wynda/@v1/model/plant/pump-3") == []
         assert _replies(device, "wynda/@v1/control/reset/motor-7") == []
         assert _replies(operator, "wynda/@v1/control/reset/motor-7") == [b"answer"]
-        assert _replies(operator, "wynda/@v1/model/pump-3") == [b"answer"]
-        assert _replies(operator, "wynda/@v1/register/pump-3") == []
+        assert _replies(operator, "wynda/@v1/model/plant/pump-3") == [b"answer"]
+        assert _replies(operator, "wynda/@v1/register/plant/pump-3") == []
         for queryable in queryables:
             queryable.undeclare()  # type: ignore[no-untyped-call]
-    assert "wynda/@v1/register/pump-3" not in asked
+    assert "wynda/@v1/register/plant/pump-3" not in asked
     assert "wynda/@v1/control/reset/motor-7" in asked
     assert asked.count("wynda/@v1/control/reset/motor-7") == 1
 
@@ -506,7 +506,7 @@ def test_tls_router(tmp_path: Path, certificates: Path, clean_env: None) -> None
                                     tls=certificates)),
           zenoh.open(_identity("service", endpoint, ca=ca)) as service,
           service.declare_subscriber(SAMPLE.format("*"), received),
-          service.declare_queryable("wynda/@v1/register/*", answer),
+          service.declare_queryable("wynda/@v1/register/plant/*", answer),
           zenoh.open(_identity("device", endpoint, ca=ca)) as device):
 
         def arrived() -> bool:
@@ -515,7 +515,7 @@ def test_tls_router(tmp_path: Path, certificates: Path, clean_env: None) -> None
             return received.has(SAMPLE.format("motor-7"), b"over-tls")
 
         wait_until(arrived, "a sample over TLS", WAIT)
-        assert _replies(device, "wynda/@v1/register/motor-7", 5.0) == [b"registered"]
+        assert _replies(device, "wynda/@v1/register/plant/motor-7", 5.0) == [b"registered"]
         assert received.keys() == {SAMPLE.format("motor-7")}
         with pytest.raises(zenoh.ZError):  # Zenoh's default roots do not know our test CA
             zenoh.open(_identity("device", endpoint)).close()  # type: ignore[no-untyped-call]

@@ -203,7 +203,7 @@ class Hostile:
             return keys.plant_key(ghost, "sample"), self._sample(i), MSGPACK_ENCODING
         if kind == "not_an_id":  # key chunks no plant id can be (too long)
             chunk = "z" * (5000 + i)
-            return f"{keys.PREFIX}/sample/{chunk}", self._sample(i), MSGPACK_ENCODING
+            return keys.plant_key_head("sample") + chunk, self._sample(i), MSGPACK_ENCODING
         raise AssertionError(kind)  # pragma: no cover
 
 

@@ -36,7 +36,7 @@ class _Sample:
 
 
 def _sample(plant: str, size: int) -> _Sample:
-    return _Sample(f"wynda/@v1/sample/{plant}", _Payload(b"x" * size))
+    return _Sample(f"wynda/@v1/sample/plant/{plant}", _Payload(b"x" * size))
 
 
 def _service(tmp_path: Path, **settings: int) -> WyndaService:

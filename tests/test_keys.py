@@ -115,18 +115,18 @@ def test_plant_id_pattern_matches_the_limit() -> None:
 @pytest.mark.parametrize("plant_id", GOOD_IDS)
 def test_plant_keys_build_and_parse_back(plant_id: str, topic: PlantTopic) -> None:
     key = plant_key(plant_id, topic)
-    assert key == f"wynda/@v1/{topic.value}/{plant_id}"
+    assert key == f"wynda/@v1/{topic.value}/plant/{plant_id}"
     assert parse_key(key) == ParsedKey(KeyKind.PLANT, plant_id=plant_id, topic=topic)
     assert plant_key(plant_id, topic.value) == key  # the plain string works too
 
 
 def test_plant_key_spellings() -> None:
-    assert plant_key("m", "sample") == "wynda/@v1/sample/m"
-    assert plant_key("m", "register") == "wynda/@v1/register/m"
-    assert plant_key("m", "params") == "wynda/@v1/params/m"
-    assert plant_key("m", "alert") == "wynda/@v1/alert/m"
-    assert plant_key("m", "error") == "wynda/@v1/error/m"
-    assert plant_key("m", "model") == "wynda/@v1/model/m"
+    assert plant_key("m", "sample") == "wynda/@v1/sample/plant/m"
+    assert plant_key("m", "register") == "wynda/@v1/register/plant/m"
+    assert plant_key("m", "params") == "wynda/@v1/params/plant/m"
+    assert plant_key("m", "alert") == "wynda/@v1/alert/plant/m"
+    assert plant_key("m", "error") == "wynda/@v1/error/plant/m"
+    assert plant_key("m", "model") == "wynda/@v1/model/plant/m"
     assert {t.value for t in PlantTopic} == {
         "sample", "register", "params", "alert", "error", "model"
     }
@@ -177,13 +177,13 @@ def test_zid_builders_refuse_bad_zids(zid: object) -> None:
 
 
 def test_plant_wildcard_patterns() -> None:
-    assert plant_wildcard(PlantTopic.SAMPLE) == "wynda/@v1/sample/*"
-    assert plant_wildcard("model") == "wynda/@v1/model/*"
-    assert plant_wildcard("params", "motor-*") == "wynda/@v1/params/motor-$*"
-    assert plant_wildcard("alert", "*-eu.1") == "wynda/@v1/alert/$*-eu.1"
+    assert plant_wildcard(PlantTopic.SAMPLE) == "wynda/@v1/sample/plant/*"
+    assert plant_wildcard("model") == "wynda/@v1/model/plant/*"
+    assert plant_wildcard("params", "motor-*") == "wynda/@v1/params/plant/motor-$*"
+    assert plant_wildcard("alert", "*-eu.1") == "wynda/@v1/alert/plant/$*-eu.1"
     assert plant_wildcard("sample", "motor-7") == plant_key("motor-7", "sample")
     for topic in PlantTopic:
-        assert plant_wildcard(topic) == f"wynda/@v1/{topic.value}/*"
+        assert plant_wildcard(topic) == f"wynda/@v1/{topic.value}/plant/*"
 
 
 @pytest.mark.parametrize("pattern", ["*", "motor-*", "*-eu.1", "a*b*c", "motor-7"])
@@ -223,23 +223,26 @@ def test_plant_wildcard_refuses_unknown_topics() -> None:
         "wynda/@v1/",
         "wynda/@v2/sample/m",  # another version
         "wynda/v1/sample/m",  # not verbatim
-        "other/@v1/sample/m",  # foreign
-        "xwynda/@v1/sample/m",
-        "/wynda/@v1/sample/m",
+        "other/@v1/sample/plant/m",  # foreign
+        "xwynda/@v1/sample/plant/m",
+        "/wynda/@v1/sample/plant/m",
         "wynda/@v1/sample",  # no plant id
         "wynda/@v1/samples/m",  # unknown topic
         "wynda/@v1/control/reset",  # control without a plant id
         "wynda/@v1/control/m",  # control without a verb
         "wynda/@v1/control/restart/m",  # unknown verb
-        "wynda/@v1/sample/m/extra",  # extra chunk
-        "wynda/@v1/sample/m/",  # empty extra chunk
+        "wynda/@v1/sample/plant/m/extra",  # extra chunk
+        "wynda/@v1/sample/plant/m/",  # empty extra chunk
         "wynda/@v1/control/reset/m/extra",
-        "wynda/@v1/sample/",  # empty id
-        "wynda/@v1/sample/*",  # wildcard, not a concrete key
-        "wynda/@v1/sample/**",
-        "wynda/@v1/sample/m$*",
-        "wynda/@v1/sample/mot or",
+        "wynda/@v1/sample/plant/",  # empty id
+        "wynda/@v1/sample/plant/*",  # wildcard, not a concrete key
+        "wynda/@v1/sample/plant/**",
+        "wynda/@v1/sample/plant/m$*",
+        "wynda/@v1/sample/plant/mot or",
         "wynda/@v1/plant/m/sample",  # the plant-first layout of earlier drafts
+        "wynda/@v1/sample/m",  # the <topic>/<id> layout of an earlier draft
+        "wynda/@v1/sample/plants/m",  # not the plant chunk
+        "wynda/@v1/sample/m/plant",
         "wynda/@v1/m/sample",  # id and topic swapped
         "wynda/@v1/service/" + ZID,  # no stats
         "wynda/@v1/service/" + ZID + "/stats/extra",
@@ -256,7 +259,7 @@ def test_parse_key_refuses_other_keys(key: str) -> None:
     assert info.value.argument == "key"
 
 
-@pytest.mark.parametrize("key", [None, 3, b"wynda/@v1/sample/m"])
+@pytest.mark.parametrize("key", [None, 3, b"wynda/@v1/sample/plant/m"])
 def test_parse_key_refuses_non_strings(key: object) -> None:
     with pytest.raises(InvalidArgumentError) as info:
         parse_key(key)  # type: ignore[arg-type]

@@ -336,7 +336,7 @@ def test_decoder_limits_table_gives_the_codecs_values() -> None:
 def test_key_table_has_every_key() -> None:
     section = TEXT[TEXT.index("\n## Key space\n"): TEXT.index("\n## Encodings\n")]
     for topic in PlantTopic:
-        assert f"`wynda/@v1/{topic.value}/<id>`" in section, topic
+        assert f"`{keys.plant_key_head(topic)}<id>`" in section, topic
     for verb in CONTROL_VERBS:
         assert f"`wynda/@v1/control/{verb}/<id>`" in section, verb
     assert "`wynda/@v1/service/<zid>/stats`" in section

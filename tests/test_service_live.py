@@ -120,7 +120,7 @@ def _samples_of(traj: Any, library: bool) -> tuple[np.ndarray, np.ndarray | None
 def test_fleet_of_20_plants_matches_offline_observers(session: zenoh.Session) -> None:
     plan = _fleet_plan()
     every = 50
-    params = Collector(session, "wynda/@v1/params/*")
+    params = Collector(session, "wynda/@v1/params/plant/*")
     try:
         for entry in plan:
             traj = entry["traj"]
@@ -207,7 +207,7 @@ def test_bad_input_is_reported_and_changes_nothing(session: zenoh.Session) -> No
     ids = ["bad-victim", "bad-bystander"]
     for plant_id in ids:
         register(session, plant_id, spec).message(ModelSnapshot)
-    errors = Collector(session, "wynda/@v1/error/*")
+    errors = Collector(session, "wynda/@v1/error/plant/*")
     pubs = {plant_id: publisher(session, plant_id) for plant_id in ids}
     unknown = publisher(session, "bad-nobody")
 
