@@ -98,6 +98,10 @@ _PARAMS_HEAD: Final = keys.plant_key_head(PlantTopic.PARAMS)
 _ALERT_HEAD: Final = keys.plant_key_head(PlantTopic.ALERT)
 _STOP: Final = object()
 _REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
+# Repair fetches sent per second (bursts of _REPAIRS_IN_FLIGHT): routing one costs the router
+# ≈ 3 ms of CPU with 10⁴ declared device publishers (≈ 0.5 ms with 2,000; zenoh 1.10.2).
+_REPAIR_RATE_PER_S: Final = 50.0
+_LOST_IDS: Final = 65_536  # distinct plant ids of dropped samples remembered until noted
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
 _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
@@ -187,6 +191,7 @@ class WyndaService:
         # given up by then). Both only touched by the worker, but the release.
         self._repairs = threading.Semaphore(_REPAIRS_IN_FLIGHT)
         self._repair_queue: collections.OrderedDict[str, float] = collections.OrderedDict()
+        self._repair_tokens, self._repair_stamp = float(_REPAIRS_IN_FLIGHT), 0.0  # the rate
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
@@ -204,6 +209,8 @@ class WyndaService:
         # calls back from several threads (~0.1 µs a message).
         self._byte_capacity = s.queue_max_bytes
         self._queued_bytes = 0
+        self._lost: set[str] = set()  # plant ids (from the keys) of samples the queue dropped
+        self._lost_many = False  # more than _LOST_IDS of them: every plant counts as lost
         self._queue_lock = threading.Lock()
         self._dropped = 0
         self._dropped_seen = 0  # the worker's last look at _dropped (see _reorder_under_load)
@@ -380,6 +387,10 @@ class WyndaService:
                 size = len(payload)
                 if room <= 0 or size > budget:
                     dropped += 1
+                    if len(self._lost) < _LOST_IDS:  # (the fleet learns it: `_note_lost`)
+                        self._lost.add(str(sample.key_expr)[head:])
+                    else:
+                        self._lost_many = True
                     continue
                 room -= 1
                 budget -= size
@@ -479,6 +490,17 @@ class WyndaService:
             self._queued_bytes -= drained
         return messages
 
+    def _note_lost(self) -> None:
+        """Worker: tell the fleet which plants lost samples to the queue's overflow (see
+        `Fleet.mark_lost`): without it, such a plant's next sample — maybe seconds later,
+        with reordering back on — would open a hole to wait for and fetch from its device,
+        one router-wide query per plant for samples that were received and thrown away."""
+        with self._queue_lock:
+            lost, self._lost = self._lost, set()
+            many, self._lost_many = self._lost_many, False
+        with self._lock:
+            self.fleet.mark_lost(None if many else lost)
+
     def _note_misses(self) -> None:
         """Count the queued Miss notifications per plant (once their publisher is known).
 
@@ -563,6 +585,8 @@ class WyndaService:
             messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
                 self._note_misses()
+            if self._lost or self._lost_many:
+                self._note_lost()
             now = time.monotonic()
             if window > 0.0:
                 self._reorder_under_load(window, now)
@@ -642,17 +666,29 @@ class WyndaService:
         advanced publishers) bypasses that state; its replies join the ingest queue like
         any sample, the reorder buffer puts them in order, and what was applied already is
         dropped as duplicates. The Fleet asks at most once per reorder window per plant; at
-        most `_REPAIRS_IN_FLIGHT` are outstanding, the others wait in `_repair_queue` (the
-        worker sends them as slots free up, until their hole's window is over). None is sent
-        while the ingest queue is more than half full: a fetch replays a whole cache, which
-        would only deepen an overload (those holes then become gaps, as before)."""
-        session = self._session
+        most `_REPAIRS_IN_FLIGHT` are outstanding and `_REPAIR_RATE_PER_S` are sent a second
+        (in bursts of `_REPAIRS_IN_FLIGHT`), the others wait in `_repair_queue` (the worker
+        sends them as slots free up, until their hole's window is over). None is sent while
+        the ingest queue is more than half full: a fetch replays a whole cache, which would
+        only deepen an overload (those holes then become gaps, as before).
+
+        Why the rate and the session: a query on a key nobody declared costs the router time
+        in proportion to the keys declared beside it (≈ 3 ms of CPU per fetch with 10⁴ device
+        publishers). Sent from the router session, `get` waited for that routing: thousands
+        of holes at once (an overload's drops, before `Fleet.mark_lost`) stalled the worker
+        for tens of seconds. From the outbound client session `get` returns in microseconds
+        and the routing runs on the router's receive thread, bounded by the rate (as is the
+        Python thread zenoh starts per fetch for its reply callback, which only enqueues)."""
+        session = self._outbound
         queue = self._repair_queue
         if session is None:
             queue.clear()
             return
         timeout = max(self.fleet.reorder_window, 0.1)
         now = time.monotonic()
+        self._repair_tokens = min(float(_REPAIRS_IN_FLIGHT), self._repair_tokens
+                                  + (now - self._repair_stamp) * _REPAIR_RATE_PER_S)
+        self._repair_stamp = now
         congested = len(self._queue) > self._capacity // 2
         while queue:
             plant_id, until = next(iter(queue.items()))
@@ -660,8 +696,10 @@ class WyndaService:
                 del queue[plant_id]
                 self.counters.repairs_skipped += 1
                 continue
-            if congested or not self._repairs.acquire(blocking=False):
+            if congested or self._repair_tokens < 1.0 or \
+                    not self._repairs.acquire(blocking=False):
                 return
+            self._repair_tokens -= 1.0
             del queue[plant_id]
             done = _Once(self._repairs.release)
             try:

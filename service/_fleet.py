@@ -45,7 +45,7 @@ import itertools
 import json
 import math
 from collections import OrderedDict, deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar, Final, NamedTuple, cast
@@ -318,11 +318,14 @@ class _Group:
         self.posterior = np.zeros(cap, dtype=bool)  # x_hat holds x̂(k|k) of a step this run
         self.holds = np.zeros(cap, dtype=bool)  # the plant's reorder buffer holds samples
         self.holding = 0  # how many plants of the group hold some (0: the fast path only)
+        # The service dropped some of the plant's samples (`Fleet.mark_lost`): its next jump
+        # in seq is a gap at once, not held back for samples that will never come.
+        self.lost = np.zeros(cap, dtype=bool)
 
     _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps",
                       "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
                       "x_hat", "theta", "theta_std", "innovation", "nis", "dirty", "posterior",
-                      "holds")
+                      "holds", "lost")
 
     def _fit(self) -> None:
         """Grow the per-slot arrays to the bank's capacity (the bank doubles when full)."""
@@ -350,6 +353,7 @@ class _Group:
         self.awaiting_x0[slot] = False
         self.posterior[slot] = False
         self.holds[slot] = False  # (the Fleet has discarded the slot's held samples)
+        self.lost[slot] = False
         self.psi_group[slot] = -1
         self.drift.clear(slot)
 
@@ -840,6 +844,22 @@ class Fleet:
 
     # --- persistence ------------------------------------------------------------------------
 
+    def mark_lost(self, plant_ids: Iterable[str] | None = None) -> None:
+        """The service dropped samples of these plants (of every plant: None) before they
+        reached the fleet — its ingest queue overflowed. Each one's next jump in seq is then
+        a gap at once, as the overload policy says, and not held in its reorder buffer for a
+        reorder window (with a repair fetch) waiting for samples that were received and
+        thrown away. Unknown ids are ignored."""
+        if plant_ids is None:
+            for group in self.groups.values():
+                group.lost[list(group.plants)] = True
+            return
+        plants = self.plants
+        for plant_id in plant_ids:
+            plant = plants.get(plant_id)
+            if plant is not None:
+                plant.group.lost[plant.slot] = True
+
     def take_dirty(self, *, every: bool = False) -> list[str]:
         """The plants changed since they were last checkpointed (stepped, registered, reset,
         rejected a sample), or `every` plant; their flags are cleared, so the caller must save
@@ -1114,7 +1134,7 @@ class Fleet:
         # Python loop per such plant); all the others keep the vectorised rule above.
         slow: np.ndarray | None = None
         if self.reorder_window > 0.0 and (group.holding or expiring or jump.any()):
-            picked = jump > 0
+            picked = (jump > 0) & ~group.lost[slots]
             if group.holding:
                 picked |= group.holds[slots]
             slow = np.unique(np.concatenate([slots[picked],
@@ -1142,6 +1162,7 @@ class Fleet:
             group.dirty[slots[jump > 0]] = True
 
         keep = np.flatnonzero(applied)
+        group.lost[slots[keep]] = False  # (their jump, if any, was counted just above)
         # (Samples released from reorder buffers are appended to `rows` as new columns.)
         more = None if slow is None else self._reorder(group, rows, slow, slots, seq, order,
                                                        now, everything, result)

@@ -66,6 +66,21 @@ def test_message_bound_still_applies_to_small_messages(tmp_path: Path) -> None:
     assert (len(svc._queue), svc._dropped, svc._queued_bytes) == (5, 3, 50)
 
 
+def test_dropped_samples_name_their_plants_for_the_fleet(tmp_path: Path) -> None:
+    """What the queue drops is remembered by plant id and handed to the fleet
+    (`Fleet.mark_lost`), so that the holes it leaves count as gaps at once."""
+    svc = _service(tmp_path, queue_size=2)
+    for plant in ("p0", "p1", "p2", "p3", "p2"):
+        svc._on_sample(_sample(plant, 10))  # type: ignore[arg-type]
+    assert svc._dropped == 3
+    assert svc._lost == {"p2", "p3"}
+    marked: list[object] = []
+    svc.fleet.mark_lost = marked.append  # type: ignore[method-assign]
+    svc._note_lost()
+    assert marked == [{"p2", "p3"}]
+    assert svc._lost == set()
+
+
 def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path) -> None:
     svc = _service(tmp_path)
     for i in range(6):

@@ -198,6 +198,36 @@ def test_hole_never_filled_becomes_a_gap_after_the_window() -> None:
     assert_matches(fleet, "lost", _clean(spec, s, [0, 1, 2, 3, 4, 7, 8, 9]))
 
 
+def test_a_plant_marked_lost_counts_its_next_hole_as_a_gap_at_once() -> None:
+    """mark_lost (the service's queue dropped samples of the plant): its next jump is a gap at
+    once, with its report, nothing held and no repair asked for, as without reordering; the
+    flag goes with that sample, so a later hole is held again. Other plants keep reordering;
+    mark_lost(None) marks every plant, and unknown ids are ignored."""
+    spec = psi_spec()
+    a = device_stream("a", seed=21, n_samples=20)
+    b = device_stream("b", seed=22, n_samples=20)
+    fleet = reorder_fleet([a, b], spec)
+    fleet.ingest([a.sample(k) for k in range(3)] + [b.sample(k) for k in range(3)], now=0.0)
+    fleet.mark_lost(["a", "nobody"])
+    result = fleet.ingest([a.sample(5), b.sample(5)], now=1.0)
+    assert counts(result) == (2, 1, 0, 2, 0)  # a: applied, 2 gaps; b: held
+    assert result.holes == ["b"]
+    [report] = reports(result, "a")
+    assert (report.code, report.seq) == ("gap", 5)
+    assert fleet.held("a") == 0
+    assert fleet.held("b") == 1
+    assert fleet.model("a").last_seq == 5
+    later = fleet.ingest([a.sample(8)], now=2.0)
+    assert counts(later) == (1, 0, 0, 0, 0)  # the flag went with seq 5: held again
+    assert fleet.held("a") == 1
+    fleet.expire(10.0, everything=True)
+    fleet.mark_lost(None)
+    both = fleet.ingest([a.sample(12), b.sample(12)], now=11.0)
+    assert counts(both) == (2, 2, 0, 3 + 6, 0)  # a: 9-11, b: 6-11
+    assert nothing_held(fleet)
+    assert_matches(fleet, "a", _clean(spec, a, [0, 1, 2, 5, 8, 12]))
+
+
 def test_holes_expire_one_by_one_each_after_its_own_wait() -> None:
     """Two holes (5 and 8 missing), the second seen 1.5 s after the first: the first is given
     up at its deadline (7 applied), the second only at its own (9 applied), unless it fills
