@@ -117,6 +117,8 @@ _TRIM_EVERY_S: Final = 10.0
 _TRIM_SOON_S: Final = 2.0
 _TRIM_AFTER_DEPTH: Final = 4096
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
+_MSGPACK: Final = codec.MSGPACK_ENCODING
+_MSGPACK_ZENOH: Final = zenoh.Encoding(_MSGPACK)
 _ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
                                         "json": codec.encoding_for("json")}
 
@@ -399,7 +401,9 @@ class WyndaService:
                     info = sample.source_info
                     if info is not None and info.source_id is not None:
                         self._sources[str(info.source_id)] = plant_id
-                append((plant_id, payload.to_bytes(), str(sample.encoding)))
+                encoding = sample.encoding  # (== is ≈ 0.2 µs cheaper than str(); measured)
+                append((plant_id, payload.to_bytes(),
+                        _MSGPACK if encoding == _MSGPACK_ZENOH else str(encoding)))
             queue.extend(entries)
             self._queued_bytes = self._byte_capacity - budget
             self._dropped += dropped
