@@ -67,7 +67,7 @@ import numpy as np
 import zenoh
 import zenoh.ext as zenoh_ext
 
-from schemas import codec, keys
+from schemas import codec, keys, limits
 from schemas.codec import Format
 from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import PlantTopic
@@ -119,8 +119,9 @@ _TRIM_AFTER_DEPTH: Final = 4096
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _MSGPACK: Final = codec.MSGPACK_ENCODING
 _MSGPACK_ZENOH: Final = zenoh.Encoding(_MSGPACK)
-_ENCODINGS: Final[dict[Format, str]] = {"msgpack": codec.encoding_for("msgpack"),
-                                        "json": codec.encoding_for("json")}
+# (as zenoh Encodings: a put given a str parses it every time)
+_ENCODINGS: Final[dict[Format, zenoh.Encoding]] = {
+    fmt: zenoh.Encoding(codec.encoding_for(fmt)) for fmt in ("msgpack", "json")}
 
 
 def _payload_format(query: zenoh.Query) -> Format:
@@ -389,8 +390,11 @@ class WyndaService:
                 size = len(payload)
                 if room <= 0 or size > budget:
                     dropped += 1
-                    if len(self._lost) < _LOST_IDS:  # (the fleet learns it: `_note_lost`)
-                        self._lost.add(str(sample.key_expr)[head:])
+                    lost = str(sample.key_expr)[head:]  # (the fleet learns it: `_note_lost`)
+                    if len(lost) > limits.MAX_PLANT_ID_LENGTH:
+                        pass  # no plant's: not remembered (≤ _LOST_IDS short ids are)
+                    elif len(self._lost) < _LOST_IDS:
+                        self._lost.add(lost)
                     else:
                         self._lost_many = True
                     continue

@@ -70,10 +70,10 @@ def test_dropped_samples_name_their_plants_for_the_fleet(tmp_path: Path) -> None
     """What the queue drops is remembered by plant id and handed to the fleet
     (`Fleet.mark_lost`), so that the holes it leaves count as gaps at once."""
     svc = _service(tmp_path, queue_size=2)
-    for plant in ("p0", "p1", "p2", "p3", "p2"):
+    for plant in ("p0", "p1", "p2", "p3", "p2", "x" * (limits.MAX_PLANT_ID_LENGTH + 1)):
         svc._on_sample(_sample(plant, 10))  # type: ignore[arg-type]
-    assert svc._dropped == 3
-    assert svc._lost == {"p2", "p3"}
+    assert svc._dropped == 4
+    assert svc._lost == {"p2", "p3"}  # (a key chunk no plant id can be is not kept)
     marked: list[object] = []
     svc.fleet.mark_lost = marked.append  # type: ignore[method-assign]
     svc._note_lost()
