@@ -26,6 +26,7 @@ from service.engine import (
     SnapshotError,
     WyNDAObserver,
 )
+from service.engine._drift import state_size
 
 
 def plain(snapshot: dict[str, Any]) -> dict[str, Any]:
@@ -209,6 +210,45 @@ def test_fit_grows_and_keeps_state(drift_traj: Trajectory) -> None:
     assert fleet.drift.capacity == 64
     assert plain(fleet.drift.snapshot(0)) == before
     assert fleet.drift.config(63) is None
+
+
+def test_rows_hold_the_glr_accumulators_only_once_a_plant_uses_glr(
+        drift_traj: Trajectory) -> None:
+    """A bank of CUSUM / Page–Hinkley detectors keeps shorter rows (no GLR accumulators);
+    configuring (or restoring) a GLR detector widens every row, and neither the widening nor
+    the bank it shares changes any plant's numbers: snapshots are the same length and bit for
+    bit what a bank of that detector alone gives, alarms included."""
+    plain_cusum = Fleet([drift_traj, drift_traj], DriftConfig())
+    assert plain_cusum.drift._states.shape[1] < state_size(plain_cusum.n, plain_cusum.p)
+    plain_glr = Fleet([drift_traj], DriftConfig(detector="glr"))
+    assert plain_glr.drift._states.shape[1] == state_size(plain_glr.n, plain_glr.p)
+    mixed = Fleet([drift_traj, drift_traj], DriftConfig())
+    mixed.run(200)
+    before = plain(mixed.drift.snapshot(int(mixed.slots[0])))
+    assert len(before["state"]) == state_size(mixed.n, mixed.p)
+    mixed.drift.configure(int(mixed.slots[1]), DriftConfig(detector="glr"))
+    mixed.drift.clear(int(mixed.slots[1]))
+    assert mixed.drift._states.shape[1] == state_size(mixed.n, mixed.p)
+    assert plain(mixed.drift.snapshot(int(mixed.slots[0]))) == before
+    # the GLR plant from here on equals a GLR bank fed the same samples from the same point
+    glr_late = Fleet([drift_traj], DriftConfig(detector="glr"))
+    glr_late.bank.set(int(glr_late.slots[0]), mixed.bank.get(int(mixed.slots[1])))
+    glr_late.k = 200
+    plain_cusum.run(3200)
+    mixed.run(3200)
+    glr_late.run(3200)
+    def seen(events: list[DriftEvent]) -> list[tuple[Any, ...]]:
+        return [(e.kind, e.seq, e.change_seq, e.statistic, e.changed.tolist()) for e in events]
+
+    assert seen(mixed.events[0]) == seen(plain_cusum.events[0])
+    assert alarms(mixed.events[0])
+    assert plain(mixed.drift.snapshot(int(mixed.slots[0]))) == plain(
+        plain_cusum.drift.snapshot(int(plain_cusum.slots[0])))
+    assert plain(mixed.drift.snapshot(int(mixed.slots[1]))) == plain(
+        glr_late.drift.snapshot(int(glr_late.slots[0])))
+    narrow = DriftBank(mixed.n, mixed.p, 2)
+    narrow.restore(1, mixed.drift.snapshot(int(mixed.slots[1])))
+    assert plain(narrow.snapshot(1)) == plain(mixed.drift.snapshot(int(mixed.slots[1])))
 
 
 def test_take_copies_the_chosen_detectors_only(drift_traj: Trajectory) -> None:

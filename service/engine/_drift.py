@@ -65,8 +65,8 @@ a ``cleared`` event reports θ̂ before (the slow reference mean of θ̂ frozen 
 now, with Δ in σ units of θ̂'s own empirical fluctuation (σθ = √diag Pθ is not a calibrated
 standard error: Rθ = I is arbitrary).
 
-Per-plant state: ``24 + n + 16 p`` float64 (218 for (n, p) = (2, 12), 507 for (3, 30)), plus
-the config row (18 floats).
+Per-plant state: ``24 + n + 12 p`` float64 (98 for (n, p) = (2, 6)); a bank in which some plant
+uses GLR keeps ``24 + n + 16 p + K`` (130), plus the config row (15 floats) either way.
 """
 
 from __future__ import annotations
@@ -119,9 +119,16 @@ EV_NONE, EV_ALARM, EV_CLEARED, EV_HOLD_OVER = 0, 1, 2, 3
 
 
 def state_size(n: int, p: int) -> int:
-    """Floats of detector state per plant: 24 scalars, σ² (n), M, Q, Ī, C, θ̄, var θ, θ_before
-    (7p) and the detector's own accumulators (max of 5p for CUSUM/PH, (K+1)p + K for GLR)."""
+    """Floats of detector state per plant, as a snapshot holds it: 24 scalars, σ² (n), M, Q, Ī,
+    C, θ̄, var θ, θ_before (7p) and the detector's own accumulators (max of 5p for CUSUM/PH,
+    (K+1)p + K for GLR)."""
     return _S_SCALARS + n + 7 * p + max(5 * p, (GLR_BLOCKS + 1) * p + GLR_BLOCKS)
+
+
+def _state_size_without_glr(n: int, p: int) -> int:
+    """The row a bank with no GLR detector keeps: CUSUM and Page–Hinkley use 5p accumulators
+    (the rest of a snapshot's state is zero for them)."""
+    return _S_SCALARS + n + 7 * p + 5 * p
 
 
 @dataclass(frozen=True, slots=True)
@@ -547,7 +554,9 @@ class DriftBank:
         self._n = check_count(n_states, "n_states")
         self._p = check_count(n_params, "n_params")
         capacity = check_count(capacity, "capacity")
-        self._size = state_size(self._n, self._p)
+        # Rows as long as the bank's detectors need: the GLR accumulators ((K+1)p + K floats,
+        # a quarter of a (2, 6) row) only once a plant is configured for GLR (`_widen`).
+        self._size = _state_size_without_glr(self._n, self._p)
         self._states = np.zeros((capacity, self._size))
         self._cfgs = np.zeros((capacity, CONFIG_SIZE))
         self._configs: list[DriftConfig | None] = [None] * capacity
@@ -555,8 +564,17 @@ class DriftBank:
 
     @property
     def state_floats(self) -> int:
-        """Floats of detector state per plant (the config row adds CONFIG_SIZE)."""
-        return self._size
+        """Floats of detector state per plant at most (a bank with a GLR detector; the config
+        row adds CONFIG_SIZE)."""
+        return state_size(self._n, self._p)
+
+    def _widen(self) -> None:
+        """Rows long enough for GLR (once; the added floats are zero, as in a fresh row)."""
+        full = state_size(self._n, self._p)
+        if self._size < full:
+            states = np.zeros((self.capacity, full))
+            states[:, : self._size] = self._states
+            self._states, self._size = states, full
 
     @property
     def capacity(self) -> int:
@@ -590,6 +608,8 @@ class DriftBank:
         slot = self._slot(slot)
         if not isinstance(config, DriftConfig):
             raise InvalidArgumentError("config", "a DriftConfig", type(config).__name__)
+        if config.detector == "glr":
+            self._widen()
         row = np.zeros(CONFIG_SIZE)
         row[_C_ENABLED] = 1.0 if config.enabled else 0.0
         row[_C_DETECTOR] = float(DETECTORS.index(config.detector))
@@ -784,9 +804,15 @@ class DriftBank:
         return {
             "format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION, "n_states": self._n,
             "n_params": self._p, "config": None if config is None else config.as_dict(),
-            "state": self._states[slot].copy(),
+            "state": self._full_row(slot),
             "saved_lambda": self._saved_lambda.get(slot),
         }
+
+    def _full_row(self, slot: int) -> np.ndarray:
+        """The slot's state at the snapshot's length (zeros where the row is narrower)."""
+        state = np.zeros(state_size(self._n, self._p))
+        state[: self._size] = self._states[slot]
+        return state
 
     def restore(self, slot: int, data: Mapping[str, Any]) -> None:
         """Restore `snapshot()` data into `slot`; SnapshotError names what is wrong."""
@@ -804,7 +830,7 @@ class DriftBank:
             raise SnapshotError("n_states", f"expected shape {(self._n, self._p)}")
         try:
             config = None if data["config"] is None else DriftConfig(**data["config"])
-            state = as_array(data["state"], "state", (self._size,))
+            state = as_array(data["state"], "state", (state_size(self._n, self._p),))
         except (InvalidArgumentError, TypeError) as exc:
             raise SnapshotError("config" if not isinstance(exc, InvalidArgumentError) or
                                 exc.argument != "state" else "state", str(exc)) from exc
@@ -817,12 +843,14 @@ class DriftBank:
         if saved is not None and (isinstance(saved, bool) or not isinstance(saved, int | float)
                                   or not 0.0 < float(saved) <= 1.0):
             raise SnapshotError("saved_lambda", f"expected None or a λ in (0, 1], got {saved!r}")
+        if state[self._size :].any():  # (a GLR detector's accumulators, whatever its config)
+            self._widen()
         if config is not None:
             self.configure(slot, config)
         else:
             self._cfgs[slot] = 0.0
             self._configs[slot] = None
-        self._states[slot] = state
+        self._states[slot] = state[: self._size]
         if saved is None:
             self._saved_lambda.pop(slot, None)
         else:
