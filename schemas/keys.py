@@ -35,6 +35,8 @@ child of a level that other keys pass through:
   ``get_matches``);
 * topic, ``plant``, id: ``sample`` has one child; 7 µs (9 µs with advanced publishers).
 
+(``python bench/routing.py`` measures the last two side by side.)
+
 Declaring the service's keys instead would cost ≈ 1.3–2 kB each and did not make the route
 cheaper (docs/ARCHITECTURE.md has the measurements).
 

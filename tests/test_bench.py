@@ -113,3 +113,19 @@ def test_tiny_run_of_every_benchmark_writes_the_report(tmp_path: Path) -> None:
     plotted = {name for name in SCRIPTS
                if Results.load(tmp_path / "bench-logs" / f"{name}.json").plots}
     assert expected <= plotted
+
+
+def test_routing_benchmark_measures_both_key_layouts() -> None:
+    """bench/routing.py (the figures behind the key space, docs/ARCHITECTURE.md) at toy size:
+    one row per device kind, a CPU figure per layout and their ratio."""
+    proc = subprocess.run([sys.executable, "bench/routing.py", "--tiny"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = [line for line in proc.stdout.splitlines()
+            if line.startswith(("no device", "declared", "advanced"))]
+    assert len(rows) == 3, proc.stdout
+    for row in rows:
+        previous, current, ratio = (float(x) for x in row.split()[-3:])
+        assert previous > 0.0
+        assert current > 0.0
+        assert ratio == pytest.approx(current / previous, abs=0.01)
