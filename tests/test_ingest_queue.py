@@ -2,18 +2,20 @@
 drain (no Zenoh session: the callback is driven with stand-in samples, which is exactly what
 Zenoh hands it). The live overload behaviour is exercised by tests/test_hostile.py and
 bench/soak.py; this pins the byte budget, which a flood of large messages would need minutes
-of real traffic to reach."""
+of real traffic to reach. Also here, with the same stand-ins: what the queue's drops tell the
+fleet, and the pacing of repair fetches (a stand-in outbound session, a controlled clock)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pydantic import ValidationError
 
-from schemas import limits
-from service import ServiceSettings, WyndaService
+from schemas import keys, limits
+from service import ServiceSettings, WyndaService, _app
 
 
 @dataclass
@@ -79,6 +81,45 @@ def test_dropped_samples_name_their_plants_for_the_fleet(tmp_path: Path) -> None
     svc._note_lost()
     assert marked == [{"p2", "p3"}]
     assert svc._lost == set()
+
+
+class _Outbound:
+    """Stands in for the outbound session: records each repair fetch, answers none yet."""
+
+    def __init__(self) -> None:
+        self.fetched: list[tuple[str, Any]] = []
+
+    def get(self, selector: str, handler: Any, **_: object) -> None:
+        self.fetched.append((selector, handler))
+
+
+def test_repair_fetches_go_out_in_bursts_then_at_the_rate(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Holes waiting for a repair fetch: one burst of at most _REPAIRS_IN_FLIGHT goes out
+    through the outbound session, then no more than _REPAIR_RATE_PER_S a second (each fetch
+    costs the router milliseconds at 10⁴ devices), and only as fetches end; a hole whose
+    window has passed is dropped unsent."""
+    clock = [1000.0]
+    monkeypatch.setattr(_app.time, "monotonic", lambda: clock[0])
+    svc = _service(tmp_path, reorder_window_ms=2000.0)
+    outbound = _Outbound()
+    svc._outbound = outbound  # type: ignore[assignment]
+    for i in range(200):
+        svc._repair_queue[f"p{i}"] = clock[0] + 2.0
+    svc._repair()
+    burst = _app._REPAIRS_IN_FLIGHT
+    assert len(outbound.fetched) == burst
+    assert outbound.fetched[0][0] == keys.plant_key("p0", "sample") + "/@adv/**"
+    for _, handler in outbound.fetched:  # every fetch ends: its slot is free again
+        handler.drop()
+    clock[0] += 0.5
+    svc._repair()
+    assert len(outbound.fetched) == burst + int(0.5 * _app._REPAIR_RATE_PER_S)
+    clock[0] += 2.0  # the remaining holes' windows are over
+    svc._repair()
+    assert len(outbound.fetched) == burst + int(0.5 * _app._REPAIR_RATE_PER_S)
+    assert not svc._repair_queue
+    assert svc.counters.repairs_skipped == 200 - len(outbound.fetched)
 
 
 def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path) -> None:
