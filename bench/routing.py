@@ -27,6 +27,7 @@ off); the device process is stopped by its PID; every loop is bounded.
 from __future__ import annotations
 
 import argparse
+import select
 import subprocess
 import sys
 import time
@@ -47,6 +48,7 @@ from schemas import keys
 PREVIOUS: Final = "previous draft: <topic>/<id>"
 CURRENT: Final = "current: <topic>/plant/<id>"
 PAYLOAD: Final = b"x" * 200  # about a ParamUpdate's size
+_READY_TIMEOUT_S: Final = 300.0  # declaring 10⁴ advanced publishers takes ~20 s
 
 
 def layout_key(layout: str, topic: str, index: int) -> str:
@@ -99,7 +101,8 @@ def measure(layout: str, kind: str | None, plants: int, n: int, settle_s: float)
                      kind, "--plants", str(plants)],
                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
                 assert child.stdout is not None
-                line = child.stdout.readline()  # bounded: the child declares, then says ready
+                ready, _, _ = select.select([child.stdout], [], [], _READY_TIMEOUT_S)
+                line = child.stdout.readline() if ready else "(nothing in time)"
                 if line.strip() != "ready":
                     raise RuntimeError(f"device process did not start: {line!r}")
                 time.sleep(2 * settle_s)  # its declarations reach the router
@@ -107,11 +110,12 @@ def measure(layout: str, kind: str | None, plants: int, n: int, settle_s: float)
                 time.sleep(settle_s)
                 params = [layout_key(layout, "params", i) for i in range(plants)]
                 drop = zenoh.CongestionControl.DROP
-                cpu_per_put(lambda i: outbound.put(params[i % plants], PAYLOAD,
-                                                   congestion_control=drop), n // 10, settle_s)
-                return 1e6 * cpu_per_put(lambda i: outbound.put(params[i % plants], PAYLOAD,
-                                                                congestion_control=drop),
-                                         n, settle_s)
+
+                def put(i: int) -> None:
+                    outbound.put(params[i % plants], PAYLOAD, congestion_control=drop)
+
+                cpu_per_put(put, n // 10, settle_s)  # warm-up: first routes, buffers
+                return 1e6 * cpu_per_put(put, n, settle_s)
         finally:
             if child is not None:
                 _stop_pid(child, 5.0)
