@@ -76,7 +76,8 @@ def devices(connect: str, layout: str, kind: str, plants: int) -> None:
             else:
                 made.append(session.declare_publisher(key))
         print("ready", flush=True)
-        sys.stdin.readline()  # EOF or a line: done (the parent also stops us by PID)
+        # EOF, a line or 600 s: done (the parent also stops us by its PID)
+        select.select([sys.stdin], [], [], 600.0)
 
 
 def cpu_per_put(put: Callable[[int], None], n: int, settle_s: float) -> float:
