@@ -80,6 +80,7 @@ from service._fleet import (
     IngestResult,
     RegistrationRateError,
     SpecConflictError,
+    TokenBucket,
     UnknownPlantError,
     report_for,
 )
@@ -194,7 +195,7 @@ class WyndaService:
         # given up by then). Both only touched by the worker, but the release.
         self._repairs = threading.Semaphore(_REPAIRS_IN_FLIGHT)
         self._repair_queue: collections.OrderedDict[str, float] = collections.OrderedDict()
-        self._repair_tokens, self._repair_stamp = float(_REPAIRS_IN_FLIGHT), 0.0  # the rate
+        self._repair_rate = TokenBucket(float(_REPAIRS_IN_FLIGHT), time.monotonic())
         self.counters = _Counters()
         self._lock = threading.Lock()
         self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
@@ -694,9 +695,6 @@ class WyndaService:
             return
         timeout = max(self.fleet.reorder_window, 0.1)
         now = time.monotonic()
-        self._repair_tokens = min(float(_REPAIRS_IN_FLIGHT), self._repair_tokens
-                                  + (now - self._repair_stamp) * _REPAIR_RATE_PER_S)
-        self._repair_stamp = now
         congested = len(self._queue) > self._capacity // 2
         while queue:
             plant_id, until = next(iter(queue.items()))
@@ -704,10 +702,11 @@ class WyndaService:
                 del queue[plant_id]
                 self.counters.repairs_skipped += 1
                 continue
-            if congested or self._repair_tokens < 1.0 or \
-                    not self._repairs.acquire(blocking=False):
+            if congested or not self._repairs.acquire(blocking=False):
                 return
-            self._repair_tokens -= 1.0
+            if not self._repair_rate.take(_REPAIR_RATE_PER_S, _REPAIRS_IN_FLIGHT, now):
+                self._repairs.release()  # (no fetch this time: the slot stays free)
+                return
             del queue[plant_id]
             done = _Once(self._repairs.release)
             try:

@@ -174,8 +174,9 @@ def _seq_hint(payload: bytes, encoding: str) -> int | None:
     return seq if type(seq) is int and 0 <= seq < 2**63 else None
 
 
-class _TokenBucket:
-    """`rate` reports per second with bursts of `burst`; says when suppression starts."""
+class TokenBucket:
+    """`rate` events per second with bursts of `burst` (error reports, registrations, the
+    service's repair fetches); counts what it refused in `suppressed`."""
 
     __slots__ = ("stamp", "suppressed", "tokens")
 
@@ -217,7 +218,7 @@ class Plant:
     slot: int
     epoch: int = 0
     rejected: int = 0
-    limiter: _TokenBucket | None = None
+    limiter: TokenBucket | None = None
     format: Format = "msgpack"  # the encoding it registered with: its params and errors use it
     model_cache: tuple[tuple[object, ...], bytes] | None = None  # see Fleet.model_payload
     alerts: tuple[DriftAlert, ...] = ()  # the last ALERT_HISTORY, oldest first (shared when none)
@@ -599,8 +600,8 @@ class Fleet:
         self.state_bytes = 0  # what the registered plants hold (plant_state_bytes each)
         self.unknown_rate = unknown_reports_per_s
         self.unknown_burst = float(unknown_burst)
-        self._register_bucket: _TokenBucket | None = None  # made at the first timed register
-        self._unknown_bucket: _TokenBucket | None = None  # every unknown id's reports together
+        self._register_bucket: TokenBucket | None = None  # made at the first timed register
+        self._unknown_bucket: TokenBucket | None = None  # every unknown id's reports together
         self.plants: dict[str, Plant] = {}
         self.groups: dict[tuple[int, int], _Group] = {}  # a group goes with its last plant
         # Ψ groups (library, dt) by key, with how many plants use each: freed with the last.
@@ -608,7 +609,7 @@ class Fleet:
         self._psi_libs: dict[int, tuple[CandidateLibrary, float]] = {}
         self._psi_users: dict[int, tuple[tuple[bytes, float], int]] = {}
         self._psi_next = 0
-        self._unknown: OrderedDict[str, _TokenBucket] = OrderedDict()
+        self._unknown: OrderedDict[str, TokenBucket] = OrderedDict()
         self._specs: dict[bytes, _SharedSpec] = {}
         self.dirty: set[str] = set()  # registry changes since the last `take_dirty`
         self.reorder_window = float(reorder_window_s)
@@ -698,7 +699,7 @@ class Fleet:
             return
         bucket = self._register_bucket
         if bucket is None:
-            bucket = self._register_bucket = _TokenBucket(self.register_burst, now)
+            bucket = self._register_bucket = TokenBucket(self.register_burst, now)
         if not bucket.take(self.register_rate, self.register_burst, max(now, bucket.stamp)):
             wait = (1.0 - bucket.tokens) / self.register_rate
             raise RegistrationRateError(
@@ -965,7 +966,7 @@ class Fleet:
             plant.rejected += 1
             self.dirty.add(plant.plant_id)
             if plant.limiter is None:
-                plant.limiter = _TokenBucket(self.error_burst, now)
+                plant.limiter = TokenBucket(self.error_burst, now)
             limiter = plant.limiter
         else:
             # Keyed by the id only when it is one (a key chunk may be any length), LRU.
@@ -975,7 +976,7 @@ class Fleet:
             if found is None:
                 if len(self._unknown) >= _UNKNOWN_LIMITER_SIZE:
                     self._unknown.popitem(last=False)
-                found = self._unknown[name] = _TokenBucket(self.error_burst, now)
+                found = self._unknown[name] = TokenBucket(self.error_burst, now)
             else:
                 self._unknown.move_to_end(name)
             limiter = found
@@ -1005,7 +1006,7 @@ class Fleet:
             return False
         shared = self._unknown_bucket
         if shared is None:
-            shared = self._unknown_bucket = _TokenBucket(self.unknown_burst, now)
+            shared = self._unknown_bucket = TokenBucket(self.unknown_burst, now)
         return shared.take(self.unknown_rate, self.unknown_burst, max(now, shared.stamp))
 
     # --- ingest -----------------------------------------------------------------------------
