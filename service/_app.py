@@ -94,9 +94,10 @@ __all__ = ["WyndaService", "serve"]
 log = logging.getLogger("wynda.service")
 
 # The keys' fixed heads, for slicing the plant id off a concrete key without parsing it.
-_SAMPLE_HEAD: Final = keys.plant_key_head(PlantTopic.SAMPLE)
-_PARAMS_HEAD: Final = keys.plant_key_head(PlantTopic.PARAMS)
-_ALERT_HEAD: Final = keys.plant_key_head(PlantTopic.ALERT)
+_HEADS: Final = {topic: keys.plant_key_head(topic) for topic in PlantTopic}
+_SAMPLE_HEAD: Final = _HEADS[PlantTopic.SAMPLE]
+_PARAMS_HEAD: Final = _HEADS[PlantTopic.PARAMS]
+_ALERT_HEAD: Final = _HEADS[PlantTopic.ALERT]
 _STOP: Final = object()
 _REPAIRS_IN_FLIGHT: Final = 64  # repair fetches outstanding at once (each replays one cache)
 # Repair fetches sent per second (bursts of _REPAIRS_IN_FLIGHT): routing one costs the router
@@ -145,7 +146,7 @@ def _reply_format(query: zenoh.Query) -> Format:
 
 def _plant_of(key: str, topic: PlantTopic) -> str:
     """The plant id of a concrete ``wynda/@v1/<topic>/plant/<id>`` key."""
-    return key[len(keys.plant_key_head(topic)) :]
+    return key[len(_HEADS[topic]) :]
 
 
 class _Counters:
@@ -391,13 +392,14 @@ class WyndaService:
                 size = len(payload)
                 if room <= 0 or size > budget:
                     dropped += 1
-                    lost = str(sample.key_expr)[head:]  # (the fleet learns it: `_note_lost`)
-                    if len(lost) > limits.MAX_PLANT_ID_LENGTH:
-                        pass  # no plant's: not remembered (≤ _LOST_IDS short ids are)
-                    elif len(self._lost) < _LOST_IDS:
-                        self._lost.add(lost)
-                    else:
-                        self._lost_many = True
+                    # Its plant, for the fleet (`_note_lost`): ids no plant can have are
+                    # not kept, and past _LOST_IDS of them every plant counts as lost.
+                    lost = str(sample.key_expr)[head:]
+                    if len(lost) <= limits.MAX_PLANT_ID_LENGTH:
+                        if len(self._lost) < _LOST_IDS:
+                            self._lost.add(lost)
+                        else:
+                            self._lost_many = True
                     continue
                 room -= 1
                 budget -= size
