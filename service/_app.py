@@ -1067,8 +1067,9 @@ def _warm_up() -> None:
     bank = ObserverBank(1, 1, capacity=2)
     slots = [bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
                                     np.zeros(1), np.zeros(1))) for _ in range(2)]
-    Y, Psi, bounds = np.zeros((2, 1)), np.zeros((2, 1, 1)), np.array([0, 2], dtype=np.int64)
-    step = bank.step_rounds(slots, Y, Psi, bounds)
+    rows = np.array(slots, dtype=np.int64)
+    Y, Psi, runs = np.zeros((2, 1)), np.zeros((2, 1, 1)), np.array([0, 1, 2], dtype=np.int64)
+    step = bank.step_runs_unchecked(rows, Y, Psi, runs)
     drift = DriftBank(1, 1, 2)  # the detectors' compiled loop too
     for slot in slots:
         drift.configure(slot, DriftConfig())
@@ -1076,11 +1077,10 @@ def _warm_up() -> None:
     bank.step(slots, Y, Psi)
     bank.get(slots[0]).step(np.zeros(1), np.zeros((1, 1)))
     if PARTS > 1:  # the kernels that split large micro-batches over the cores
-        one_part = np.array([0, 1], dtype=np.int64)
-        step = bank.step_rounds_unchecked(np.array(slots, dtype=np.int64), Y, Psi, bounds,
-                                          one_part)
+        one_part = np.array([0, 2], dtype=np.int64)
+        step = bank.step_runs_unchecked(rows, Y, Psi, runs, one_part)
         drift.update_unchecked(bank, step.slots, step, np.zeros(2), np.zeros(2), Y, Psi,
-                               bounds[one_part])
+                               runs[one_part])
 
 
 def _load_malloc_trim() -> Callable[[int], int] | None:

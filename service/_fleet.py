@@ -26,9 +26,9 @@ Ingest of one micro-batch (`Fleet.ingest`):
    jump is at once without a window. Only such plants pay for a Python loop;
 4. Ψ: built server-side from y and u for plants with a library, one `psi_batch` per
    (library, dt);
-5. step: in rounds — round r holds the r-th applied row of every plant, and all rounds go to
-   one `ObserverBank.step_rounds` call, so a plant's samples are applied in order while plants
-   are stepped side by side;
+5. step: each plant's applied rows in one run, in order, and all runs in one
+   `ObserverBank.step_runs_unchecked` call, which steps blocks of plants side by side through
+   their runs, so a plant's samples are applied in order;
 6. publish: a ParamUpdate for every row that is its plant's k-th, 2k-th, … applied sample,
    describing that very sample (with a rate limit: the plant's last due row, at most every
    1/f s);
@@ -512,30 +512,22 @@ class Checkpoint:
         return [entry.record() for entry in self.entries]
 
 
-def _rounds(slots: np.ndarray, rank: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The order to step rows in, given each row's plant (`slots`) and its rank among that
-    plant's rows: (round bounds, the permutation, part bounds or None).
+def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Each plant's run of rows, given rows grouped by plant (`slots`, each plant's rows
+    together): (run bounds, part bounds or None).
 
-    Rows are ordered by round (rank) — round r holds each plant's r-th row, so a plant's rows
-    are stepped in order and no round holds a plant twice. A micro-batch of at least
-    `PARALLEL_MIN_ROWS` rows on a machine with several cores is first split into `PARTS`
-    groups of plants (slot mod PARTS) and ordered by (part, round): each part's rounds are
-    consecutive, and the kernels step the parts concurrently (`engine/_parallel.py`)."""
+    Run i is rows runs[i]:runs[i+1]. A micro-batch of at least `PARALLEL_MIN_ROWS` rows on a
+    machine with several cores is also split into `PARTS` consecutive groups of runs with
+    about as many rows each, ``runs[parts[q]:parts[q+1]]`` being group q: no plant is in two
+    groups, so the kernels step the groups concurrently (`engine/_parallel.py`)."""
     m = slots.shape[0]
+    new_plant = np.ones(m, dtype=bool)
+    new_plant[1:] = slots[1:] != slots[:-1]
+    runs = np.append(np.flatnonzero(new_plant), m)
     if PARTS == 1 or m < PARALLEL_MIN_ROWS:
-        by_round = np.argsort(rank, kind="stable")
-        return np.searchsorted(rank[by_round], np.arange(int(rank.max()) + 2)), by_round, None
-    span = int(rank.max()) + 1
-    key = (slots % PARTS) * span + rank
-    by_round = np.argsort(key, kind="stable")
-    key = key[by_round]
-    new_round = np.ones(m, dtype=bool)
-    new_round[1:] = key[1:] != key[:-1]
-    starts = np.flatnonzero(new_round)
-    bounds = np.append(starts, m)
-    parts = np.searchsorted(key[starts] // span, np.arange(PARTS + 1))
-    return bounds, by_round, parts
+        return runs, None
+    cuts = np.searchsorted(runs, np.arange(1, PARTS) * (m / PARTS))
+    return runs, np.concatenate(([0], cuts, [runs.shape[0] - 1])).astype(np.int64)
 
 
 class Fleet:
@@ -1101,7 +1093,7 @@ class Fleet:
 
     def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float,
                expiring: Sequence[int] = (), everything: bool = False) -> None:
-        """Order, deduplicate, build Ψ, step in rounds and schedule publishing for one group.
+        """Order, deduplicate, build Ψ, step and schedule publishing for one group.
 
         `expiring`: slots whose reorder deadline has passed (`expire`), to be given up even
         if none of their samples is in `rows`; `everything`: give up every hole they hold."""
@@ -1177,15 +1169,9 @@ class Fleet:
             total = sum(int(part.shape[0]) for part in rows.seq)
         if slots.size == 0:
             return
-        # Rounds: the r-th applied row of each plant is stepped in round r, all rounds in
-        # one bank call; every column is gathered once, through `source`.
-        starts = np.ones(slots.shape[0], dtype=bool)
-        starts[1:] = slots[1:] != slots[:-1]
-        position = np.arange(slots.shape[0])
-        rank = position - np.maximum.accumulate(np.where(starts, position, 0))
-        bounds, by_round, parts = _rounds(slots, rank)
-        source = source[by_round]
-        slots, seq = slots[by_round], seq[by_round]
+        # Each plant's rows in one run, all runs in one bank call; every column is gathered
+        # once, through `source`.
+        runs, parts = _runs(slots)
         t = np.concatenate(rows.t)[source]
         Y = np.concatenate(rows.y).reshape(-1, n)[source]
         U = self._inputs(rows)
@@ -1195,7 +1181,7 @@ class Fleet:
         self._library_psi(group, slots, Y, U, Psi, psi_known)
         self._first_measurements(group, slots, Y)
         # (every array built here, in the checked forms: the bank's checks are skipped)
-        step = group.bank.step_rounds_unchecked(slots, Y, Psi, bounds, parts)
+        step = group.bank.step_runs_unchecked(slots, Y, Psi, runs, parts)
         for row, error in step.row_errors.items():
             plant = group.plants[int(slots[row])]
             result.rejected += 1
@@ -1226,7 +1212,7 @@ class Fleet:
         # Last, once the samples are fully booked: detection only adds to what is published.
         for event in group.drift.update_unchecked(
                 group.bank, slots, step, seq.astype(np.float64), t, Y, Psi,
-                None if parts is None else bounds[parts]):
+                None if parts is None else runs[parts]):
             self._alert(group.plants[event.slot], event, result.out)
 
     def _alert(self, plant: Plant, event: DriftEvent, out: Outgoing) -> None:
@@ -1574,14 +1560,14 @@ class Fleet:
             return
         rows = np.flatnonzero(waiting)
         rows = rows[np.isfinite(Y[rows]).all(axis=1)]  # a bad row is refused by the step
-        # The first row of each plant (rows are in round order).
+        # The first row of each plant (each plant's rows are in order).
         first_slots, first = np.unique(slots[rows], return_index=True)
         group.bank.start_from(first_slots, Y[rows[first]])
         group.awaiting_x0[first_slots] = False
 
     def _schedule(self, group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
                   ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing) -> None:
-        """ParamUpdates for this micro-batch's applied rows (`ok_rows`, in round order).
+        """ParamUpdates for this micro-batch's applied rows (`ok_rows`; each plant's in order).
 
         A row is due when it is its plant's k-th, 2k-th, … applied sample (k =
         ``publish.every``); the update describes exactly that sample. With a rate limit

@@ -419,3 +419,81 @@ def test_start_from_refuses_bad_input_and_changes_nothing(slots: list[int], X0: 
     for a, b in zip(before, after, strict=True):
         for name in a:
             assert np.asarray(a[name]).tobytes() == np.asarray(b[name]).tobytes()
+
+
+# --------------------------------------------------------------------------- runs
+
+
+def runs_data(slots: Sequence[int], lengths: Sequence[int], seed: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows grouped by plant: plant slots[i] gets lengths[i] rows (0: not in the call), the
+    plants in a shuffled order; (slots per row, Y, Psi, run bounds)."""
+    rng = np.random.default_rng(seed)
+    pick = [i for i in rng.permutation(len(slots)).tolist() if lengths[i] > 0]
+    slot_rows = np.repeat(np.asarray(slots, dtype=np.int64)[pick],
+                          np.asarray(lengths)[pick]).astype(np.int64)
+    runs = np.concatenate([[0], np.cumsum(np.asarray(lengths)[pick])]).astype(np.int64)
+    m = slot_rows.shape[0]
+    return slot_rows, rng.normal(size=(m, N)), 0.01 * rng.normal(size=(m, N, P)), runs
+
+
+def as_rounds(slots: np.ndarray, runs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same rows for `step_rounds`: (row permutation into round order, round bounds)."""
+    rank = np.arange(slots.shape[0]) - np.repeat(runs[:-1], np.diff(runs))
+    order = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[order], np.arange(int(rank.max(initial=-1)) + 2))
+    return order, bounds.astype(np.int64)
+
+
+RUN_SCENARIOS = {
+    # runs of very different lengths: a block's lanes finish at different rows
+    "uneven": (10, (), [1, 7, 0, 3, 12, 1, 1, 5, 9, 2]),
+    # more than 64 plants: several blocks, the last one partial
+    "wide": (150, (), [(i * 37) % 11 + 1 for i in range(150)]),
+    # one row each (singles), and one long run among them
+    "singles": (80, (), [1] * 79 + [40]),
+    # safeguards=False plants mixed in: the reference path, round by round
+    "plain-mixed": (20, (0, 3, 7), [(i % 4) + 1 for i in range(20)]),
+}
+
+
+@pytest.mark.parametrize("split", [None, 1, 2, 3], ids=["serial", "1-part", "2-parts",
+                                                        "3-parts"])
+@pytest.mark.parametrize("name", list(RUN_SCENARIOS))
+def test_step_runs_equals_step_rounds(name: str, split: int | None) -> None:
+    """step_runs_unchecked ≡ step_rounds on the same rows in round order, bit for bit, with
+    the runs in one loop or split into parts; several calls in a row."""
+    count, plain, lengths = RUN_SCENARIOS[name]
+    bank, oracle, slots = twin_banks(count, plain)
+    for call in range(3):
+        S, Y, Psi, runs = runs_data(slots, lengths, seed=17 * call + len(name))
+        parts = None if split is None else np.unique(np.linspace(
+            0, runs.shape[0] - 1, split + 1).astype(np.int64))
+        got = bank.step_runs_unchecked(S, Y, Psi, runs, parts)
+        order, bounds = as_rounds(S, runs)
+        want = oracle.step_rounds(S[order], Y[order], Psi[order], bounds)
+        assert got.ok.all()
+        assert got.slots.tolist() == S.tolist()
+        for field in OUTPUTS:
+            assert raw(getattr(got, field)[order]) == raw(getattr(want, field)), field
+        assert state_bytes(bank) == state_bytes(oracle)
+
+
+def test_step_runs_bad_row_mid_run() -> None:
+    """A NaN row inside a run is refused alone: the plant's next rows step from the state
+    before it, its lane-mates are unaffected, exactly as through step_rounds."""
+    bank, oracle, slots = twin_banks(70)
+    S, Y, Psi, runs = runs_data(slots, [5] * 70, seed=3)
+    bad = [int(runs[2]) + 2, int(runs[40]) + 0, int(runs[69]) + 4]
+    Y[bad[0], 0] = np.nan
+    Psi[bad[1], 1, 2] = np.inf
+    Y[bad[2], 1] = np.nan
+    got = bank.step_runs_unchecked(S, Y, Psi, runs)
+    order, bounds = as_rounds(S, runs)
+    want = oracle.step_rounds(S[order], Y[order], Psi[order], bounds)
+    assert np.flatnonzero(~got.ok).tolist() == sorted(bad)
+    assert sorted(got.row_errors) == sorted(bad)
+    assert sorted(got.errors) == sorted(int(S[row]) for row in bad)
+    for field in OUTPUTS:
+        assert raw(getattr(got, field)[order]) == raw(getattr(want, field)), field
+    assert state_bytes(bank) == state_bytes(oracle)

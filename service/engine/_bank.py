@@ -300,6 +300,51 @@ class ObserverBank:
                                     bound_array, parts)
         return self._result(slot_array, Y_arr, Psi_arr, outs, status)
 
+    def step_runs_unchecked(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
+                            runs: np.ndarray, parts: np.ndarray | None = None
+                            ) -> BankStepResult:
+        """Several samples per plant, grouped by plant: rows ``runs[i]:runs[i+1]`` are all of
+        one plant's rows, to be applied in row order, and no plant has two runs.
+
+        Equal, bit for bit, to `step_rounds` with round r holding each plant's r-th row, but
+        each block of plants is gathered once for all its rows instead of once per round
+        (≈ a third of a (2, 6) row's stepping time when plants have many rows each, as from
+        SampleBatches). The result's rows are these rows, in this order.
+
+        Unchecked, like `step_rounds_unchecked`: `slots` int64 and occupied, `runs` int64
+        from 0 to len(slots), increasing, `Y` (m, n) and `Psi` (m, n, p) float64, built by the
+        caller (the Fleet). `parts`: int64 bounds of runs, ``runs[parts[q]:parts[q+1]]`` being
+        group q, to be stepped concurrently (see `_parallel.py`); None: one loop."""
+        m = int(slots.shape[0])
+        n, p, lay = self.n_states, self.n_params, self._layout
+        outs = np.empty((m, lay.output_size))
+        status = np.empty(m, dtype=np.int64)
+        lengths = np.diff(runs)
+        run_slots = slots[runs[:-1]]
+        if (self._configs[run_slots, CFG_SAFEGUARDS] == 0.0).any():
+            # Plain-mode plants go through the reference path, round by round.
+            rank = np.arange(m) - np.repeat(runs[:-1], lengths)
+            for r in range(int(lengths.max(initial=0))):
+                rows = np.flatnonzero(rank == r)
+                sub_outs = np.empty((rows.shape[0], lay.output_size))
+                sub_status = np.empty(rows.shape[0], dtype=np.int64)
+                self._step_into(slots[rows], Y[rows], Psi[rows], sub_outs, sub_status)
+                outs[rows], status[rows] = sub_outs, sub_status
+            return self._result(slots, Y, Psi, outs, status)
+        # Within each part the runs longest first (what the kernel's blocks need).
+        longest = int(lengths.max(initial=0)) + 1
+        if parts is None:
+            order = np.argsort(-lengths, kind="stable")
+            _kernel.step_bank_runs(n, p, self._offsets, self._states, self._configs, run_slots,
+                                   runs, order, Y, Psi, outs, status, self._scratch)
+        else:
+            part_of = np.repeat(np.arange(parts.shape[0] - 1), np.diff(parts))
+            order = np.argsort(part_of * longest + (longest - lengths), kind="stable")
+            _kernel.step_bank_runs_parts(n, p, self._offsets, self._states, self._configs,
+                                         run_slots, runs, order, Y, Psi, outs, status,
+                                         self._scratch, parts)
+        return self._result(slots, Y, Psi, outs, status)
+
     def _checked_slots(self, slots: np.ndarray, bounds: np.ndarray) -> np.ndarray:
         """Integer, occupied slots, distinct within each round ``bounds[r]:bounds[r+1]``."""
         if slots.ndim != 1 or (slots.size and slots.dtype.kind not in "iu"):

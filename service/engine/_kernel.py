@@ -1075,6 +1075,92 @@ def step_bank_parts(  # pragma: no cover - compiled
 
 
 @_jit
+def _step_run_range(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
+    run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
+    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int, first: int,
+    last: int,
+) -> None:
+    """Runs ``order[first:last]``, `BLOCK` of them at a time, each in a lane of its own.
+
+    Run i is rows ``run_starts[i] : run_starts[i+1]``, all of plant ``run_slots[i]``, in the
+    order they are to be applied. A block's plants are gathered into the SoA buffers once,
+    stepped through all their rows and scattered back once: against `_step_round_range`
+    (gather, one step, scatter, for every round) this saves two copies of the state per row.
+    The runs of the range must be sorted longest first, so that the lanes still stepping are
+    always the block's first ones and `_step_block` needs no mask. A lane's X only changes on
+    a committed step, so the scatter at the end writes back exactly the committed states.
+    """
+    if last <= first:
+        return
+    width = min(BLOCK, last - first)
+    X, C, O, Yb, Pb, T, st = _workspace(
+        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+    )
+    ls, lc, lo = states.shape[1], cfgs.shape[1], outs.shape[1]
+    for start in range(first, last, width):
+        lanes = min(width, last - start)
+        for b in range(lanes):
+            s = run_slots[order[start + b]]
+            for k in range(ls):
+                X[k, b] = states[s, k]
+            for k in range(lc):
+                C[k, b] = cfgs[s, k]
+        head = order[start]
+        depth = run_starts[head + 1] - run_starts[head]
+        active = lanes
+        for step in range(depth):
+            while active > 0:
+                tail = order[start + active - 1]
+                if run_starts[tail + 1] - run_starts[tail] > step:
+                    break
+                active -= 1
+            for b in range(active):
+                row = run_starts[order[start + b]] + step
+                for i in range(n):
+                    Yb[i, b] = Y[row, i]
+                    for j in range(p):
+                        Pb[i * p + j, b] = Psi[row, i, j]
+                st[b] = 0
+            _step_block(n, p, off, X, C, Yb, Pb, O, T, st, active)
+            for b in range(active):
+                row = run_starts[order[start + b]] + step
+                status[row] = st[b]
+                for k in range(lo):
+                    outs[row, k] = O[k, b]
+        for b in range(lanes):
+            s = run_slots[order[start + b]]
+            for k in range(ls):
+                states[s, k] = X[k, b]
+
+
+@_jit
+def step_bank_runs(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
+    run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
+    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+) -> None:
+    """Step every run (`_step_run_range`; `order`: the runs, longest first): row r uses Y[r],
+    Psi[r] and writes outs[r], status[r]."""
+    _step_run_range(n, p, off, states, cfgs, run_slots, run_starts, order, Y, Psi, outs,
+                    status, n_scratch, 0, order.shape[0])
+
+
+@_jit_parallel
+def step_bank_runs_parts(  # pragma: no cover - compiled
+    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
+    run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
+    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int, parts: np.ndarray,
+) -> None:
+    """`step_bank_runs` with the runs split into parts run concurrently (`_parallel.py`):
+    ``order[parts[q]:parts[q+1]]`` are part q's runs (each part sorted longest first); no
+    plant has runs in two parts."""
+    for q in nb.prange(parts.shape[0] - 1):
+        _step_run_range(n, p, off, states, cfgs, run_slots, run_starts, order, Y, Psi, outs,
+                        status, n_scratch, parts[q], parts[q + 1])
+
+
+@_jit
 def step_one(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, state: np.ndarray, cfg: np.ndarray,
     y: np.ndarray, Psi: np.ndarray, out: np.ndarray, n_scratch: int,
