@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import zenoh
 from pydantic import Field, ValidationError, field_validator
@@ -340,6 +340,15 @@ def _describe(error: ErrorDetails, *, from_env: bool) -> str:
     return text
 
 
+# The largest batch the service's links negotiate (Zenoh's default: 65,535 B). Zenoh receives
+# each batch into a buffer of this size, and a buffer stays allocated while any message read
+# from it waits in the inbox: with small batches (a device sending single Samples), a backlog
+# of 16,384 messages held ~30 MB of mostly empty 64 kB buffers, and the service's RSS rose and
+# fell by that much with every backlog (seen in bench/soak.py). 16 kB keeps a SampleBatch of
+# ~130 (2, 6) samples with Ψ in one batch (larger messages are fragmented and reassembled by
+# Zenoh), and cuts that transient memory by four.
+LINK_BATCH_BYTES: Final = 16_384
+
 _ZENOH_KEYS: tuple[tuple[str, str], ...] = (
     ("zenoh_mode", "mode"),
     ("listen", "listen/endpoints"),
@@ -351,8 +360,8 @@ def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
     """The Zenoh session configuration these settings describe.
 
     Without ``zenoh_config`` the session starts from Zenoh's defaults with multicast scouting
-    off (a service should join the routers it is told about, not whatever answers on the LAN),
-    then takes mode, listen and connect from the settings. With a file, the file is the base and
+    off (a service should join the routers it is told about, not whatever answers on the LAN)
+    and batches of at most `LINK_BATCH_BYTES`, then takes mode, listen and connect from the settings. With a file, the file is the base and
     only the mode/listen/connect the user set explicitly (any layer but the defaults) replace
     its values, so a file's own endpoints are not clobbered by our defaults.
 
@@ -363,6 +372,7 @@ def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
     if settings.zenoh_config is None:
         config = zenoh.Config()
         _insert(config, "scouting/multicast/enabled", False, "zenoh_config")
+        _insert(config, "transport/link/tx/batch_size", LINK_BATCH_BYTES, "zenoh_config")
         chosen = [field for field, _ in _ZENOH_KEYS]
     else:
         try:

@@ -42,6 +42,7 @@ from schemas.messages import (
     ServiceStats,
 )
 from service import ServiceSettings, WyndaService
+from service._settings import LINK_BATCH_BYTES
 
 N_SAMPLES = 600
 
@@ -194,6 +195,26 @@ def test_fleet_of_20_plants_matches_offline_observers(session: zenoh.Session) ->
     np.testing.assert_array_equal(np.array(as_json["theta"]), model(session, entry["id"]).theta)
     assert as_json["term_names"][0].startswith("x1'")
     assert len(as_json["equations"]) == 2
+
+
+def test_a_batch_larger_than_a_zenoh_batch_is_applied(session: zenoh.Session) -> None:
+    """The service negotiates 16 kB Zenoh batches (LINK_BATCH_BYTES): a SampleBatch of 400
+    (2, 6) samples with Ψ (≈ 49 kB) travels in fragments and is applied whole, in order."""
+    plant_id = "big-batch-0"
+    spec = PlantSpec(n_states=2, n_params=6, dt=0.01)
+    register(session, plant_id, spec)
+    rng = np.random.default_rng(21)
+    K = 400
+    Y, Psi = rng.normal(size=(K, 2)), 0.3 * rng.normal(size=(K, 2, 6))
+    payload = codec.encode(SampleBatch(seq=list(range(K)), t=0.01 * np.arange(K), y=Y, psi=Psi))
+    assert len(payload) > 2 * LINK_BATCH_BYTES  # at least three fragments
+    pub = publisher(session, plant_id)
+    pub.put(payload)
+    pub.undeclare()
+    snapshot = wait_for_seq(session, plant_id, K - 1)
+    assert snapshot.samples_applied == K and snapshot.gaps == 0
+    offline = offline_observer(spec, Y[0]).run(Y, Psi)
+    assert relative_error(snapshot.theta, offline.theta_hat[-1]) <= 1e-12
 
 
 # --- bad input ----------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import pytest
 from service._errors import ConfigError
 from service._settings import (
     CONFIG_ENV_VAR,
+    LINK_BATCH_BYTES,
     ServiceSettings,
     env_var_name,
     load_settings,
@@ -271,6 +272,8 @@ def test_zenoh_config_without_file() -> None:
     assert zenoh_json(config, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
     assert zenoh_json(config, "connect/endpoints") == []
     assert zenoh_json(config, "scouting/multicast/enabled") is False
+    # small link batches: a backlog in the inbox holds small receive buffers (_settings.py)
+    assert zenoh_json(config, "transport/link/tx/batch_size") == LINK_BATCH_BYTES == 16_384
 
 
 def test_zenoh_config_applies_mode_listen_connect() -> None:
@@ -299,8 +302,10 @@ def test_zenoh_file_endpoints_survive_defaults(tmp_path: Path) -> None:
     assert zenoh_json(config, "mode") == "peer"
     assert zenoh_json(config, "listen/endpoints") == ["tcp/127.0.0.1:7600"]
     assert zenoh_json(config, "connect/endpoints") == ["tcp/10.0.0.9:7447"]
-    # the file is the base: multicast scouting is left as the file (here: Zenoh) has it
+    # the file is the base: multicast scouting and the batch size are left as the file (here:
+    # Zenoh's defaults) has them
     assert zenoh_json(config, "scouting/multicast/enabled") is not False
+    assert zenoh_json(config, "transport/link/tx/batch_size") == 65_535
 
 
 def test_zenoh_file_values_yield_to_explicit_settings(
