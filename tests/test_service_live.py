@@ -212,7 +212,8 @@ def test_a_batch_larger_than_a_zenoh_batch_is_applied(session: zenoh.Session) ->
     pub.put(payload)
     pub.undeclare()
     snapshot = wait_for_seq(session, plant_id, K - 1)
-    assert snapshot.samples_applied == K and snapshot.gaps == 0
+    assert snapshot.samples_applied == K
+    assert snapshot.gaps == 0
     offline = offline_observer(spec, Y[0]).run(Y, Psi)
     assert relative_error(snapshot.theta, offline.theta_hat[-1]) <= 1e-12
 
