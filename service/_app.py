@@ -565,6 +565,8 @@ class WyndaService:
     def _work(self) -> None:
         s = self.settings
         wait = s.batch_wait_ms / 1000.0
+        linger = s.batch_linger_ms / 1000.0
+        next_start = 0.0
         window = s.reorder_window_ms / 1000.0
         checkpoint_due = time.monotonic() + s.snapshot_interval_s
         save_soon_due = 0.0
@@ -592,7 +594,17 @@ class WyndaService:
                     self._wake.clear()
                     self._worker_idle.clear()
                     self._pull()
+            rest = next_start - time.perf_counter()
+            if rest > 0.0 and not self._stopping.is_set():
+                # A micro-batch costs ≈ 0.3 ms before its first sample (dozens of numpy calls
+                # on small arrays); started back to back at a moderate load, each would carry
+                # only a few samples, and that fixed cost would keep the worker busy at any
+                # rate (measured: 84 % of a core at 20,000 samples/s). Under a heavy load a
+                # micro-batch outlasts the linger and the next starts at once.
+                time.sleep(rest)
+                self._pull()
             began = time.perf_counter()
+            next_start = began + linger
             messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
                 self._note_misses()

@@ -146,6 +146,12 @@ class ServiceSettings(BaseSettings):
         description="longest the idle worker sleeps between queue checks, ms (an arriving "
         "sample wakes it at once)",
     )
+    batch_linger_ms: float = Field(
+        1.0, ge=0, allow_inf_nan=False,
+        description="micro-batches start at most this often, ms: under a moderate load a "
+        "sample that finds the worker just started waits this long for others instead of "
+        "paying a micro-batch's fixed cost alone (0: start each as soon as the last ends)",
+    )
     snapshot_interval_s: float = Field(
         10.0, gt=0, allow_inf_nan=False, description="period of the snapshot to SQLite, s"
     )

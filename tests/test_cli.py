@@ -110,6 +110,7 @@ def test_given_flags_become_overrides() -> None:
             "--queue-size", "5",
             "--batch-max", "6",
             "--batch-wait-ms", "0.5",
+            "--batch-linger-ms", "0.25",
             "--snapshot-interval", "3",
             "--log-level", "debug",
         ]
@@ -123,6 +124,7 @@ def test_given_flags_become_overrides() -> None:
         "queue_size": 5,
         "batch_max": 6,
         "batch_wait_ms": 0.5,
+        "batch_linger_ms": 0.25,
         "snapshot_interval_s": 3.0,
         "log_level": "debug",
     }

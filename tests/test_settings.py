@@ -44,6 +44,7 @@ def test_defaults() -> None:
     assert s.zenoh_config is None
     assert s.data_dir == Path("wynda-data")
     assert (s.queue_size, s.batch_max, s.batch_wait_ms) == (200_000, 8192, 2.0)
+    assert s.batch_linger_ms == 1.0
     assert (s.snapshot_interval_s, s.stats_interval_s) == (10.0, 10.0)
     assert (s.error_reports_per_s, s.error_burst, s.max_plants) == (2.0, 5, 100_000)
     assert s.log_level == "INFO"
@@ -74,6 +75,7 @@ def test_log_level_accepts_lower_case(monkeypatch: pytest.MonkeyPatch) -> None:
 PRECEDENCE: list[tuple[str, Any, str, str, Any, Any, Any]] = [
     ("queue_size", 11, "22", "33", 11, 22, 33),
     ("batch_wait_ms", 0.5, "1.5", "2.5", 0.5, 1.5, 2.5),
+    ("batch_linger_ms", 0.0, "0.5", "3", 0.0, 0.5, 3.0),
     ("zenoh_mode", "client", "peer", '"client"', "client", "peer", "client"),
     ("data_dir", Path("a"), "b", '"c"', Path("a"), Path("b"), Path("c")),
     (
@@ -206,6 +208,7 @@ def test_the_winning_source_is_blamed(monkeypatch: pytest.MonkeyPatch, tmp_path:
         ("stats_interval_s", -1.0),
         ("error_reports_per_s", 0.0),
         ("batch_wait_ms", float("nan")),
+        ("batch_linger_ms", -1.0),
         ("zenoh_mode", "mesh"),
     ],
 )

@@ -91,6 +91,7 @@ SERVE_FLAGS: Final[tuple[Flag, ...]] = (
     Flag("--batch-max", "batch_max", "N", int),
     Flag("--batch-max-bytes", "batch_max_bytes", "B", int),
     Flag("--batch-wait-ms", "batch_wait_ms", "MS", float),
+    Flag("--batch-linger-ms", "batch_linger_ms", "MS", float),
     Flag("--snapshot-interval", "snapshot_interval_s", "S", float),
     Flag("--error-reports-per-s", "error_reports_per_s", "R", float),
     Flag("--error-burst", "error_burst", "N", int),
