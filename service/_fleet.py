@@ -438,7 +438,7 @@ class _Rows:
     u: list[np.ndarray | None] = field(default_factory=list)
     psi: list[np.ndarray | None] = field(default_factory=list)
     counts: list[int] = field(default_factory=list)
-    arrival: list[np.ndarray] = field(default_factory=list)  # message index · stride + row
+    arrival: list[int] = field(default_factory=list)  # each message's index in the batch
 
 
 @dataclass(frozen=True, slots=True)
@@ -1052,11 +1052,12 @@ class Fleet:
                          report_for(exc, plant.plant_id, _seq_hint(payload, encoding)), now,
                          result.out)
             return
-        result.received += batch.K
+        K = batch.K
+        result.received += K
         rows = self._rows_for(plant, by_group)
         rows.slots.append(plant.slot)
-        rows.counts.append(batch.K)
-        rows.arrival.append(arrival * _ARRIVAL_STRIDE + np.arange(batch.K))
+        rows.counts.append(K)
+        rows.arrival.append(arrival)
         rows.seq.append(batch.seq)
         rows.t.append(batch.t)
         rows.y.append(batch.y)
@@ -1077,10 +1078,10 @@ class Fleet:
         index = np.flatnonzero(ok)
         result.received += int(index.size)
         if index.size:
-            rows.slots.extend(items[i][0].slot for i in index.tolist())
+            good = [items[i] for i in index.tolist()]
+            rows.slots.extend(plant.slot for plant, _, _ in good)
             rows.counts.extend([1] * index.size)
-            rows.arrival.append(
-                np.array([items[i][2] for i in index.tolist()]) * _ARRIVAL_STRIDE)
+            rows.arrival.extend(arrival for _, _, arrival in good)
             rows.seq.append(decoded.seq[index])
             rows.t.append(decoded.t[index])
             rows.y.append(decoded.y[index])
@@ -1106,9 +1107,14 @@ class Fleet:
         total = seq.shape[0]
 
         # Each plant's rows in arrival order (messages decoded by different paths are
-        # collected out of order; the arrival key restores it).
-        order = (np.lexsort((np.concatenate(rows.arrival), slots)) if total
-                 else np.empty(0, dtype=np.int64))
+        # collected out of order; the arrival key, message index · stride + row, restores it).
+        if total:
+            within = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+            arrival = np.repeat(np.asarray(rows.arrival, dtype=np.int64) * _ARRIVAL_STRIDE,
+                                counts) + within
+            order = np.lexsort((arrival, slots))
+        else:
+            order = np.empty(0, dtype=np.int64)
         slots, seq = slots[order], seq[order]
         starts = np.ones(total, dtype=bool)
         starts[1:] = slots[1:] != slots[:-1]
