@@ -160,14 +160,29 @@ def _short(value: object) -> str:
 # --- the observer blob -----------------------------------------------------------------------
 
 
+# An array's ext header (ndim, then each extent as uint32) by shape: a fleet's snapshots
+# have a handful of shapes, and packing the header was a third of the hook's time.
+_ARRAY_HEADERS: dict[tuple[int, ...], bytes] = {}
+# ExtType is a namedtuple whose Python-level __new__ re-checks what the hook already knows
+# (an int code, a bytes payload): built through tuple.__new__ it is the same object, in half
+# the time (the hook runs 8 times a plant at every checkpoint).
+_new_ext: Final = tuple.__new__
+
+
 def _pack_default(obj: object) -> object:
     """msgpack's hook for what it cannot pack itself: numpy arrays and numpy scalars."""
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in "fiu" or obj.ndim > _MAX_NDIM:
             raise TypeError(f"an array of {obj.dtype} with {obj.ndim} dimensions")
-        header = struct.pack(f"<B{obj.ndim}I", obj.ndim, *obj.shape)
+        shape = obj.shape
+        header = _ARRAY_HEADERS.get(shape)
+        if header is None:
+            header = struct.pack(f"<B{obj.ndim}I", obj.ndim, *shape)
+            if len(_ARRAY_HEADERS) < 4096:
+                _ARRAY_HEADERS[shape] = header
         # tobytes() is row-major whatever the array's layout; astype only if not float64 LE.
-        return msgpack.ExtType(_ARRAY_EXT, header + obj.astype("<f8", copy=False).tobytes())
+        return _new_ext(msgpack.ExtType,
+                        (_ARRAY_EXT, header + obj.astype("<f8", copy=False).tobytes()))
     if isinstance(obj, np.bool_):
         return bool(obj)
     if isinstance(obj, np.integer):

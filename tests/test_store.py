@@ -492,3 +492,28 @@ def test_a_bad_drift_blob_is_reported_with_the_plant(tmp_path: Path) -> None:
     conn.close()
     with Store.open(tmp_path) as store, pytest.raises(StoreError, match=r"broken.*drift"):
         store.load()
+
+
+@pytest.mark.parametrize("shape", [(3,), (2, 6), (6, 6), (2, 3, 4)])
+def test_array_ext_is_the_documented_layout(shape: tuple[int, ...]) -> None:
+    """An array in a blob is msgpack ext 1: ndim (u8), each extent (u32 LE), then float64 LE
+    row-major; built the fast way (cached header, tuple.__new__) it is a true ExtType, packs
+    to the same bytes as msgpack.ExtType(...) and unpacks to the same values (a transposed,
+    non-contiguous array too)."""
+    import struct
+
+    import msgpack
+
+    from service._store import _pack_default, _unpack_ext
+
+    a = np.arange(int(np.prod(shape)), dtype=np.float64).reshape(shape) * 0.5 - 1.0
+    b = a.T if a.ndim == 2 else a
+    want = msgpack.ExtType(1, struct.pack(f"<B{b.ndim}I", b.ndim, *b.shape)
+                           + np.ascontiguousarray(b).tobytes())
+    for _ in range(2):  # the second time the header comes from the cache
+        ext = _pack_default(b)
+        assert type(ext) is msgpack.ExtType
+        assert ext == want
+        assert msgpack.packb(ext) == msgpack.packb(want)
+        assert isinstance(ext, msgpack.ExtType)
+        np.testing.assert_array_equal(_unpack_ext(ext.code, ext.data), b)
