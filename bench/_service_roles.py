@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -233,11 +234,16 @@ def pub(connect: str, plants: int, undeclared: bool) -> None:
 
 
 def params_sub(connect: str) -> None:
-    arrivals: list[tuple[float, bytes]] = []
-    wall = time.time
+    # Each arrival is one bytes object, the arrival time (a float64) then the payload: bytes
+    # are not tracked by the garbage collector, so this process's collections stay short
+    # however many updates a phase brings (a collection is a pause in which arrivals are
+    # stamped late). With a list of (time, bytes) tuples, one run measured p99 29.8 ms where
+    # a second subscriber of the same updates measured 13.6 ms; with this, the two agree.
+    arrivals: list[bytes] = []
+    wall, stamp = time.time, struct.Struct("<d")
 
     def on_sample(sample: zenoh.Sample) -> None:
-        arrivals.append((wall(), sample.payload.to_bytes()))
+        arrivals.append(stamp.pack(wall()) + sample.payload.to_bytes())
 
     with zenoh.open(client_config(connect)) as session:
         subscriber = session.declare_subscriber(keys.plant_wildcard("params"), on_sample)
@@ -248,7 +254,7 @@ def params_sub(connect: str) -> None:
                 emit("cleared")
             elif command["cmd"] == "report":
                 since = float(command["since"])
-                got = list(arrivals)
+                got = [(stamp.unpack_from(item)[0], item[stamp.size:]) for item in list(arrivals)]
                 latencies, stamps, bad, early = [], [], 0, 0
                 for received, payload in got:
                     try:
