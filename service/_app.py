@@ -599,8 +599,9 @@ class WyndaService:
                 # A micro-batch costs ≈ 0.3 ms before its first sample (dozens of numpy calls
                 # on small arrays); started back to back at a moderate load, each would carry
                 # only a few samples, and that fixed cost would keep the worker busy at any
-                # rate (measured: 84 % of a core at 20,000 samples/s). Under a heavy load a
-                # micro-batch outlasts the linger and the next starts at once.
+                # rate (measured at 20,000 samples/s: 84 % of a core, 70 % with a 1 ms linger).
+                # Under a heavy load a micro-batch outlasts the linger and the next starts at
+                # once.
                 time.sleep(rest)
                 self._pull()
             began = time.perf_counter()

@@ -308,13 +308,14 @@ class ObserverBank:
 
         Equal, bit for bit, to `step_rounds` with round r holding each plant's r-th row, but
         each block of plants is gathered once for all its rows instead of once per round
-        (≈ a third of a (2, 6) row's stepping time when plants have many rows each, as from
-        SampleBatches). The result's rows are these rows, in this order.
+        (1,000 (2, 6) plants with 100 rows each: 417 → 277 ns a row split over two cores,
+        523 → 472 ns on one). The result's rows are these rows, in this order.
 
         Unchecked, like `step_rounds_unchecked`: `slots` int64 and occupied, `runs` int64
-        from 0 to len(slots), increasing, `Y` (m, n) and `Psi` (m, n, p) float64, built by the
-        caller (the Fleet). `parts`: int64 bounds of runs, ``runs[parts[q]:parts[q+1]]`` being
-        group q, to be stepped concurrently (see `_parallel.py`); None: one loop."""
+        from 0 to len(slots), strictly increasing (no empty run), `Y` (m, n) and `Psi`
+        (m, n, p) float64, built by the caller (the Fleet). `parts`: int64 bounds of runs,
+        ``runs[parts[q]:parts[q+1]]`` being group q, to be stepped concurrently (see
+        `_parallel.py`); None: one loop."""
         m = int(slots.shape[0])
         n, p, lay = self.n_states, self.n_params, self._layout
         outs = np.empty((m, lay.output_size))
