@@ -80,6 +80,7 @@ from service.engine import (
     SnapshotError,
     WyNDAObserver,
 )
+from service.engine._bank import run_bounds
 from service.engine._parallel import PARALLEL_MIN_ROWS, PARTS
 
 __all__ = ["Checkpoint", "Fleet", "FleetFullError", "IngestResult", "Outgoing",
@@ -521,9 +522,7 @@ def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     about as many rows each, ``runs[parts[q]:parts[q+1]]`` being group q: no plant is in two
     groups, so the kernels step the groups concurrently (`engine/_parallel.py`)."""
     m = slots.shape[0]
-    new_plant = np.ones(m, dtype=bool)
-    new_plant[1:] = slots[1:] != slots[:-1]
-    runs = np.append(np.flatnonzero(new_plant), m)
+    runs = run_bounds(slots)
     if PARTS == 1 or m < PARALLEL_MIN_ROWS:
         return runs, None
     cuts = np.searchsorted(runs, np.arange(1, PARTS) * (m / PARTS))

@@ -30,7 +30,15 @@ from service.engine._layout import CFG_LAMBDA_THETA, CFG_SAFEGUARDS, CFG_TRACE_C
 from service.engine._observer import WyNDAObserver, snapshot_of_rows, status_error
 from service.engine._reference import step_plain
 
-__all__ = ["BankStepResult", "ObserverBank"]
+__all__ = ["BankStepResult", "ObserverBank", "run_bounds"]
+
+
+def run_bounds(slots: np.ndarray) -> np.ndarray:
+    """Where each plant's run starts in rows grouped by plant (`slots`, each plant's rows
+    together), and len(slots) last: run i is rows ``[bounds[i], bounds[i+1])``."""
+    new_plant = np.ones(slots.shape[0], dtype=bool)
+    new_plant[1:] = slots[1:] != slots[:-1]
+    return np.append(np.flatnonzero(new_plant), slots.shape[0])
 
 
 @dataclass(slots=True)
@@ -266,38 +274,15 @@ class ObserverBank:
         bound_array = bound_array.astype(np.int64)
         slot_array = self._checked_slots(slot_array, bound_array)
         n, p = self.n_states, self.n_params
-        return self.step_rounds_unchecked(slot_array, as_array(Y, "Y", (m, n)),
-                                          as_array(Psi, "Psi", (m, n, p)), bound_array)
-
-    def step_rounds_unchecked(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
-                              bounds: np.ndarray, parts: np.ndarray | None = None
-                              ) -> BankStepResult:
-        """`step_rounds` without its argument checks, for a caller that built the arrays
-        itself in the checked forms: `slots` int64, occupied and distinct within each round,
-        `bounds` int64 from 0 to len(slots), non-decreasing, `Y` (m, n) and `Psi` (m, n, p)
-        float64 (the Fleet: its micro-batches are small, and the checks cost ≈ 30 µs each
-        time). Wrong arrays here corrupt the bank: never pass anything from outside.
-
-        `parts`: int64 round bounds of groups of rounds that share no plant, to be stepped
-        concurrently (rounds parts[q]:parts[q+1] are group q; see `_parallel.py`); None: one
-        loop over the rounds."""
-        slot_array, bound_array, Y_arr, Psi_arr = slots, bounds, Y, Psi
-        m = int(slot_array.shape[0])
-        n, p, lay = self.n_states, self.n_params, self._layout
-        outs = np.empty((m, lay.output_size))
-        status = np.empty(m, dtype=np.int64)
-        if (self._configs[slot_array, CFG_SAFEGUARDS] == 0.0).any():
-            for a, b in zip(bound_array[:-1].tolist(), bound_array[1:].tolist(), strict=True):
-                self._step_into(slot_array[a:b], Y_arr[a:b], Psi_arr[a:b], outs[a:b],
-                                status[a:b])
-        elif parts is None:
-            _kernel.step_bank_rounds(n, p, self._offsets, self._states, self._configs,
-                                     slot_array, Y_arr, Psi_arr, outs, status, self._scratch,
-                                     bound_array)
-        else:
-            _kernel.step_bank_parts(n, p, self._offsets, self._states, self._configs,
-                                    slot_array, Y_arr, Psi_arr, outs, status, self._scratch,
-                                    bound_array, parts)
+        Y_arr, Psi_arr = as_array(Y, "Y", (m, n)), as_array(Psi, "Psi", (m, n, p))
+        # Rows in round order are each plant's rows in order: grouped by plant (a stable
+        # sort), they are the runs `step_runs_unchecked` steps, with the same results.
+        by_plant = np.argsort(slot_array, kind="stable")
+        grouped = slot_array[by_plant]
+        grouped_outs, grouped_status = self._step_runs(
+            grouped, Y_arr[by_plant], Psi_arr[by_plant], run_bounds(grouped), None)
+        outs, status = np.empty_like(grouped_outs), np.empty_like(grouped_status)
+        outs[by_plant], status[by_plant] = grouped_outs, grouped_status  # back to round order
         return self._result(slot_array, Y_arr, Psi_arr, outs, status)
 
     def step_runs_unchecked(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
@@ -306,16 +291,25 @@ class ObserverBank:
         """Several samples per plant, grouped by plant: rows ``runs[i]:runs[i+1]`` are all of
         one plant's rows, to be applied in row order, and no plant has two runs.
 
-        Equal, bit for bit, to `step_rounds` with round r holding each plant's r-th row, but
-        each block of plants is gathered once for all its rows instead of once per round
-        (1,000 (2, 6) plants with 100 rows each: 417 → 277 ns a row split over two cores,
-        523 → 472 ns on one). The result's rows are these rows, in this order.
+        Equal, bit for bit, to `step` called once per round with round r holding each plant's
+        r-th row, but each block of plants is gathered once for all its rows instead of once
+        per round (1,000 (2, 6) plants with 100 rows each: 417 → 277 ns a row split over two
+        cores, 523 → 472 ns on one, against the earlier round-by-round kernel). The result's
+        rows are these rows, in this order.
 
-        Unchecked, like `step_rounds_unchecked`: `slots` int64 and occupied, `runs` int64
-        from 0 to len(slots), strictly increasing (no empty run), `Y` (m, n) and `Psi`
-        (m, n, p) float64, built by the caller (the Fleet). `parts`: int64 bounds of runs,
+        Without argument checks, for a caller that built the arrays itself in the checked
+        forms (the Fleet: the checks cost ≈ 30 µs a call): `slots` int64 and occupied, `runs`
+        int64 from 0 to len(slots), strictly increasing (no empty run; `run_bounds`), `Y`
+        (m, n) and `Psi` (m, n, p) float64. Wrong arrays here corrupt the bank: never pass
+        anything from outside. `parts`: int64 bounds of runs,
         ``runs[parts[q]:parts[q+1]]`` being group q, to be stepped concurrently (see
         `_parallel.py`); None: one loop."""
+        outs, status = self._step_runs(slots, Y, Psi, runs, parts)
+        return self._result(slots, Y, Psi, outs, status)
+
+    def _step_runs(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, runs: np.ndarray,
+                   parts: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """`step_runs_unchecked`'s outputs and status rows, before `_result` reads them."""
         m = int(slots.shape[0])
         n, p, lay = self.n_states, self.n_params, self._layout
         outs = np.empty((m, lay.output_size))
@@ -331,7 +325,7 @@ class ObserverBank:
                 sub_status = np.empty(rows.shape[0], dtype=np.int64)
                 self._step_into(slots[rows], Y[rows], Psi[rows], sub_outs, sub_status)
                 outs[rows], status[rows] = sub_outs, sub_status
-            return self._result(slots, Y, Psi, outs, status)
+            return outs, status
         # Within each part the runs longest first (what the kernel's blocks need).
         longest = int(lengths.max(initial=0)) + 1
         if parts is None:
@@ -344,7 +338,7 @@ class ObserverBank:
             _kernel.step_bank_runs_parts(n, p, self._offsets, self._states, self._configs,
                                          run_slots, runs, order, Y, Psi, outs, status,
                                          self._scratch, parts)
-        return self._result(slots, Y, Psi, outs, status)
+        return outs, status
 
     def _checked_slots(self, slots: np.ndarray, bounds: np.ndarray) -> np.ndarray:
         """Integer, occupied slots, distinct within each round ``bounds[r]:bounds[r+1]``."""

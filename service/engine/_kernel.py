@@ -1029,52 +1029,6 @@ def step_bank(  # pragma: no cover - compiled
 
 
 @_jit
-def _step_round_range(  # pragma: no cover - compiled
-    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
-    bounds: np.ndarray, first: int, last: int,
-) -> None:
-    """Rounds first … last-1 in order (rows bounds[r]:bounds[r+1] are round r), with one
-    workspace for all of them."""
-    width = min(BLOCK, max(bounds[last] - bounds[first], 1))
-    X, C, O, Yb, Pb, T, st = _workspace(
-        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
-    )
-    for r in range(first, last):
-        a, b = bounds[r], bounds[r + 1]
-        _step_rows(n, p, off, states, cfgs, slots[a:b], Y[a:b], Psi[a:b], outs[a:b],
-                   status[a:b], X, C, O, Yb, Pb, T, st)
-
-
-@_jit
-def step_bank_rounds(  # pragma: no cover - compiled
-    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
-    bounds: np.ndarray,
-) -> None:
-    """`step_bank` over consecutive rounds: rows bounds[r]:bounds[r+1] form round r, whose
-    slots are distinct; round r+1 sees the states round r committed. One call instead of one
-    per round (a plant with K samples in a micro-batch needs K rounds)."""
-    _step_round_range(n, p, off, states, cfgs, slots, Y, Psi, outs, status, n_scratch, bounds,
-                      0, bounds.shape[0] - 1)
-
-
-@_jit_parallel
-def step_bank_parts(  # pragma: no cover - compiled
-    n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
-    Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
-    bounds: np.ndarray, parts: np.ndarray,
-) -> None:
-    """`step_bank_rounds` with its rounds split into parts run concurrently (`_parallel.py`):
-    rounds parts[q]:parts[q+1] are part q's, and no plant appears in two parts, so each part
-    steps its rounds in order on a thread of its own."""
-    for q in nb.prange(parts.shape[0] - 1):
-        if parts[q + 1] > parts[q]:
-            _step_round_range(n, p, off, states, cfgs, slots, Y, Psi, outs, status, n_scratch,
-                              bounds, parts[q], parts[q + 1])
-
-
-@_jit
 def _step_run_range(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
     run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
@@ -1085,8 +1039,9 @@ def _step_run_range(  # pragma: no cover - compiled
 
     Run i is rows ``run_starts[i] : run_starts[i+1]``, all of plant ``run_slots[i]``, in the
     order they are to be applied. A block's plants are gathered into the SoA buffers once,
-    stepped through all their rows and scattered back once: against `_step_round_range`
-    (gather, one step, scatter, for every round) this saves two copies of the state per row.
+    stepped through all their rows and scattered back once: against gathering, stepping and
+    scattering once per row (as `_step_rows` does for `step_bank`), this saves two copies of the
+    state per row.
     The runs of the range must be sorted longest first, so that the lanes still stepping are
     always the block's first ones and `_step_block` needs no mask. A lane's X only changes on
     a committed step, so the scatter at the end writes back exactly the committed states.
