@@ -445,6 +445,11 @@ def as_rounds(slots: np.ndarray, runs: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return order, bounds.astype(np.int64)
 
 
+def merged(rounds: list[BankStepResult]) -> dict[str, np.ndarray]:
+    """The per-round results' OUTPUTS, concatenated in round order."""
+    return {name: np.concatenate([getattr(r, name) for r in rounds]) for name in OUTPUTS}
+
+
 RUN_SCENARIOS = {
     # runs of very different lengths: a block's lanes finish at different rows
     "uneven": (10, (), [1, 7, 0, 3, 12, 1, 1, 5, 9, 2]),
@@ -461,8 +466,9 @@ RUN_SCENARIOS = {
                                                         "3-parts"])
 @pytest.mark.parametrize("name", list(RUN_SCENARIOS))
 def test_step_runs_equals_step_rounds(name: str, split: int | None) -> None:
-    """step_runs_unchecked ≡ step_rounds on the same rows in round order, bit for bit, with
-    the runs in one loop or split into parts; several calls in a row."""
+    """step_runs_unchecked ≡ `step` called once per round on the same rows (round r: each
+    plant's r-th row), bit for bit, with the runs in one loop or split into parts; several
+    calls in a row. (Not step_rounds as the oracle: it now takes the runs path itself.)"""
     count, plain, lengths = RUN_SCENARIOS[name]
     bank, oracle, slots = twin_banks(count, plain)
     for call in range(3):
@@ -471,17 +477,17 @@ def test_step_runs_equals_step_rounds(name: str, split: int | None) -> None:
             0, runs.shape[0] - 1, split + 1).astype(np.int64))
         got = bank.step_runs_unchecked(S, Y, Psi, runs, parts)
         order, bounds = as_rounds(S, runs)
-        want = oracle.step_rounds(S[order], Y[order], Psi[order], bounds)
+        want = merged(step_by_round(oracle, S[order], Y[order], Psi[order], bounds))
         assert got.ok.all()
         assert got.slots.tolist() == S.tolist()
         for field in OUTPUTS:
-            assert raw(getattr(got, field)[order]) == raw(getattr(want, field)), field
+            assert raw(getattr(got, field)[order]) == raw(want[field]), field
         assert state_bytes(bank) == state_bytes(oracle)
 
 
 def test_step_runs_bad_row_mid_run() -> None:
     """A NaN row inside a run is refused alone: the plant's next rows step from the state
-    before it, its lane-mates are unaffected, exactly as through step_rounds."""
+    before it, its lane-mates are unaffected, exactly as through `step` round by round."""
     bank, oracle, slots = twin_banks(70)
     S, Y, Psi, runs = runs_data(slots, [5] * 70, seed=3)
     bad = [int(runs[2]) + 2, int(runs[40]) + 0, int(runs[69]) + 4]
@@ -490,10 +496,10 @@ def test_step_runs_bad_row_mid_run() -> None:
     Y[bad[2], 1] = np.nan
     got = bank.step_runs_unchecked(S, Y, Psi, runs)
     order, bounds = as_rounds(S, runs)
-    want = oracle.step_rounds(S[order], Y[order], Psi[order], bounds)
+    want = merged(step_by_round(oracle, S[order], Y[order], Psi[order], bounds))
     assert np.flatnonzero(~got.ok).tolist() == sorted(bad)
     assert sorted(got.row_errors) == sorted(bad)
     assert sorted(got.errors) == sorted(int(S[row]) for row in bad)
     for field in OUTPUTS:
-        assert raw(getattr(got, field)[order]) == raw(getattr(want, field)), field
+        assert raw(getattr(got, field)[order]) == raw(want[field]), field
     assert state_bytes(bank) == state_bytes(oracle)
