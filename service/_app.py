@@ -299,7 +299,8 @@ class WyndaService:
                                           self._on_control),
                 session.declare_queryable(keys.stats_key(self._zid), self._on_stats),
             ]
-            self._outbound = _outbound_session(session, config, s.zenoh_mode)
+            outbound = _outbound_config(config, s.zenoh_mode)
+            self._outbound = session if outbound is None else zenoh.open(outbound)
             # Announced last: once the token is visible, the service answers and publishes.
             self._declared.append(
                 session.liveliness().declare_token(keys.liveliness_key(self._zid)))
@@ -1033,16 +1034,16 @@ def _advanced_subscriber(session: zenoh.Session, settings: ServiceSettings,
     )
 
 
-def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
-                      ) -> zenoh.Session:
-    """The session the service publishes through: `session` itself unless it is a router with
-    a TCP listener, then a client session connected to that listener (see `WyndaService`)."""
+def _outbound_config(config: zenoh.Config, mode: str) -> zenoh.Config | None:
+    """The config of the client session the service publishes through when its own session
+    (configured by `config`) is a router with a TCP listener; None when the service's own
+    session should publish (see `WyndaService`)."""
     if mode != "router":
-        return session
+        return None
     try:
         endpoints = json.loads(config.get_json("listen/endpoints"))
     except (zenoh.ZError, ValueError):
-        return session
+        return None
     if isinstance(endpoints, dict):  # per-mode form: {"router": [...], ...}
         endpoints = endpoints.get("router", [])
     for endpoint in endpoints if isinstance(endpoints, list) else []:
@@ -1056,6 +1057,10 @@ def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
         client.insert_json5("mode", '"client"')
         client.insert_json5("connect/endpoints", json.dumps([f"tcp/{host}:{match.group(2)}"]))
         client.insert_json5("scouting/multicast/enabled", "false")
+        # Its link to the listener is the first hop of every ParamUpdate (sent with DROP): it
+        # queues as the listener's links do (LINK_DATA_QUEUE_BATCHES, or the user's file).
+        for key in ("transport/link/tx/batch_size", "transport/link/tx/queue/size/data"):
+            client.insert_json5(key, config.get_json(key))
         # A router that requires passwords refuses a client without one: the outbound
         # session logs in with the router's own credentials when its config has them.
         for name in ("user", "password"):
@@ -1065,8 +1070,8 @@ def _outbound_session(session: zenoh.Session, config: zenoh.Config, mode: str
                 value = None
             if isinstance(value, str) and value:
                 client.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(value))
-        return zenoh.open(client)
-    return session
+        return client
+    return None
 
 
 def _warm_up() -> None:

@@ -355,6 +355,14 @@ def _describe(error: ErrorDetails, *, from_env: bool) -> str:
 # Zenoh), and cuts that transient memory by four.
 LINK_BATCH_BYTES: Final = 16_384
 
+# Batches in each link's queue of data-priority messages (Zenoh's default: 2). A put with
+# CongestionControl.DROP (every ParamUpdate) is dropped when this queue stays full for 1 ms,
+# and a quarter-size batch fills four times sooner: with 2 batches of 16 kB, a client that
+# paused reading for a moment (its callbacks waiting for the GIL) lost ParamUpdates that
+# 2 x 64 kB had held. 8 x 16 kB queues as many bytes as Zenoh's default did, and Zenoh allocates
+# a queue's batches only as they are needed.
+LINK_DATA_QUEUE_BATCHES: Final = 8
+
 _ZENOH_KEYS: tuple[tuple[str, str], ...] = (
     ("zenoh_mode", "mode"),
     ("listen", "listen/endpoints"),
@@ -367,7 +375,8 @@ def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
 
     Without ``zenoh_config`` the session starts from Zenoh's defaults with multicast scouting
     off (a service should join the routers it is told about, not whatever answers on the LAN)
-    and batches of at most `LINK_BATCH_BYTES`, then takes mode, listen and connect from the
+    and batches of at most `LINK_BATCH_BYTES`, `LINK_DATA_QUEUE_BATCHES` of them queued per
+    link, then takes mode, listen and connect from the
     settings. With a file, the file is the base and only the mode/listen/connect the user set
     explicitly (any layer but the defaults) replace its values, so a file's own endpoints are
     not clobbered by our defaults.
@@ -380,6 +389,8 @@ def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
         config = zenoh.Config()
         _insert(config, "scouting/multicast/enabled", False, "zenoh_config")
         _insert(config, "transport/link/tx/batch_size", LINK_BATCH_BYTES, "zenoh_config")
+        _insert(config, "transport/link/tx/queue/size/data", LINK_DATA_QUEUE_BATCHES,
+                "zenoh_config")
         chosen = [field for field, _ in _ZENOH_KEYS]
     else:
         try:

@@ -34,7 +34,12 @@ import pytest
 import zenoh
 
 from client._transport import ZenohTransport
-from service._settings import LINK_BATCH_BYTES, load_settings, zenoh_config
+from service._settings import (
+    LINK_BATCH_BYTES,
+    LINK_DATA_QUEUE_BATCHES,
+    load_settings,
+    zenoh_config,
+)
 from tests._live import free_port, wait_until
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -139,6 +144,7 @@ def test_service_toml_loads_and_builds_a_client_config(clean_env: None) -> None:
     assert _json(config, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
     assert _json(config, "transport/auth/usrpwd/user") == make_acl.SERVICE_USER
     assert _json(config, "transport/link/tx/batch_size") == LINK_BATCH_BYTES
+    assert _json(config, "transport/link/tx/queue/size/data") == LINK_DATA_QUEUE_BATCHES
 
 
 def _unit(path: Path) -> dict[str, dict[str, list[str]]]:

@@ -42,7 +42,8 @@ from schemas.messages import (
     ServiceStats,
 )
 from service import ServiceSettings, WyndaService
-from service._settings import LINK_BATCH_BYTES
+from service._app import _outbound_config
+from service._settings import LINK_BATCH_BYTES, LINK_DATA_QUEUE_BATCHES, zenoh_config
 
 N_SAMPLES = 600
 
@@ -418,12 +419,23 @@ def test_a_json_device_gets_json_back(session: zenoh.Session) -> None:
 ])
 def test_the_main_session_publishes_unless_a_router_has_a_tcp_port(
         mode: str, endpoints: list[str]) -> None:
-    from service._app import _outbound_session
-
     config = zenoh.Config()
     config.insert_json5("listen/endpoints", json.dumps(endpoints))
-    main_session = object()
-    assert _outbound_session(main_session, config, mode) is main_session  # type: ignore[arg-type]
+    assert _outbound_config(config, mode) is None
+
+
+def test_the_outbound_session_queues_as_the_listener_does() -> None:
+    """The outbound session's link is the first hop of every ParamUpdate (sent with DROP): it
+    gets the listener's batch size and data queue, and connects to the listener's port."""
+    port = free_port()
+    config = zenoh_config(ServiceSettings(listen=[f"tcp/0.0.0.0:{port}"]))
+    outbound = _outbound_config(config, "router")
+    assert outbound is not None
+    assert json.loads(outbound.get_json("mode")) == "client"
+    assert json.loads(outbound.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{port}"]
+    assert json.loads(outbound.get_json("transport/link/tx/batch_size")) == LINK_BATCH_BYTES
+    assert json.loads(outbound.get_json("transport/link/tx/queue/size/data")) \
+        == LINK_DATA_QUEUE_BATCHES
 
 
 def test_the_service_publishes_through_its_own_client_session(

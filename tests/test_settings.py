@@ -14,6 +14,7 @@ from service._errors import ConfigError
 from service._settings import (
     CONFIG_ENV_VAR,
     LINK_BATCH_BYTES,
+    LINK_DATA_QUEUE_BATCHES,
     ServiceSettings,
     env_var_name,
     load_settings,
@@ -277,6 +278,10 @@ def test_zenoh_config_without_file() -> None:
     assert zenoh_json(config, "scouting/multicast/enabled") is False
     # small link batches: a backlog in the inbox holds small receive buffers (_settings.py)
     assert zenoh_json(config, "transport/link/tx/batch_size") == LINK_BATCH_BYTES == 16_384
+    # ... queued 8 deep, as many bytes as Zenoh's default 2 x 64 kB: ParamUpdates, sent with
+    # DROP, are dropped when the queue stays full for 1 ms (seen with 2 x 16 kB on loaded CI)
+    assert zenoh_json(config, "transport/link/tx/queue/size/data") == LINK_DATA_QUEUE_BATCHES
+    assert LINK_DATA_QUEUE_BATCHES * LINK_BATCH_BYTES >= 2 * 65_535
 
 
 def test_zenoh_config_applies_mode_listen_connect() -> None:
