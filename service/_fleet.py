@@ -513,16 +513,16 @@ class Checkpoint:
         return [entry.record() for entry in self.entries]
 
 
-def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+def _runs(slots: np.ndarray, one_each: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """Each plant's run of rows, given rows grouped by plant (`slots`, each plant's rows
-    together): (run bounds, part bounds or None).
+    together; `one_each`: every row a plant of its own): (run bounds, part bounds or None).
 
     Run i is rows runs[i]:runs[i+1]. A micro-batch of at least `PARALLEL_MIN_ROWS` rows on a
     machine with several cores is also split into `PARTS` consecutive groups of runs with
     about as many rows each, ``runs[parts[q]:parts[q+1]]`` being group q: no plant is in two
     groups, so the kernels step the groups concurrently (`engine/_parallel.py`)."""
     m = slots.shape[0]
-    runs = run_bounds(slots)
+    runs = np.arange(m + 1, dtype=np.int64) if one_each else run_bounds(slots)
     if PARTS == 1 or m < PARALLEL_MIN_ROWS:
         return runs, None
     cuts = np.searchsorted(runs, np.arange(1, PARTS) * (m / PARTS))
@@ -1105,28 +1105,43 @@ class Fleet:
         seq = np.concatenate(rows.seq) if rows.seq else np.empty(0, dtype=np.int64)
         total = seq.shape[0]
 
-        # Each plant's rows in arrival order (messages decoded by different paths are
-        # collected out of order; the arrival key, message index · stride + row, restores it).
-        if total:
-            within = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-            arrival = np.repeat(np.asarray(rows.arrival, dtype=np.int64) * _ARRIVAL_STRIDE,
-                                counts) + within
-            order = np.lexsort((arrival, slots))
+        # One row per plant (the usual micro-batch of single Samples spread over a fleet):
+        # sorted by plant, each row's only predecessor is its plant's watermark, and the
+        # general bookkeeping below (≈ 25 numpy calls, a fifth of a small micro-batch's fixed
+        # cost) has nothing to find.
+        one_each = False
+        if total == len(rows.counts):
+            order = np.argsort(slots, kind="stable")
+            by_slot = slots[order]
+            one_each = not bool((by_slot[1:] == by_slot[:-1]).any())
+        if one_each:
+            slots, seq = by_slot, seq[order]
+            prev_applied = group.last_seq[slots]
+            applied = seq > prev_applied
         else:
-            order = np.empty(0, dtype=np.int64)
-        slots, seq = slots[order], seq[order]
-        starts = np.ones(total, dtype=bool)
-        starts[1:] = slots[1:] != slots[:-1]
-        previous = np.empty(total, dtype=np.int64)
-        previous[starts] = group.last_seq[slots[starts]]
-        previous[~starts] = seq[:-1][~starts[1:]]
-        if bool((seq[~starts] > previous[~starts]).all()):
-            # Rows at or below the watermark form a prefix of each plant's run.
-            applied = seq > group.last_seq[slots]
-        else:
-            applied = self._sequential_mask(slots, seq, group.last_seq)
-        # Gaps, against the previous applied row of the same plant (or the watermark).
-        prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
+            # Each plant's rows in arrival order (messages decoded by different paths are
+            # collected out of order; the arrival key, message index · stride + row, restores
+            # it).
+            if total:
+                within = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+                arrival = np.repeat(np.asarray(rows.arrival, dtype=np.int64) * _ARRIVAL_STRIDE,
+                                    counts) + within
+                order = np.lexsort((arrival, slots))
+            else:
+                order = np.empty(0, dtype=np.int64)
+            slots, seq = slots[order], seq[order]
+            starts = np.ones(total, dtype=bool)
+            starts[1:] = slots[1:] != slots[:-1]
+            previous = np.empty(total, dtype=np.int64)
+            previous[starts] = group.last_seq[slots[starts]]
+            previous[~starts] = seq[:-1][~starts[1:]]
+            if bool((seq[~starts] > previous[~starts]).all()):
+                # Rows at or below the watermark form a prefix of each plant's run.
+                applied = seq > group.last_seq[slots]
+            else:
+                applied = self._sequential_mask(slots, seq, group.last_seq)
+            # Gaps, against the previous applied row of the same plant (or the watermark).
+            prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
         jump = np.where(applied & (prev_applied != _NO_SEQ), seq - prev_applied - 1, 0)
         # Plants with a jump, or with samples held, go through their reorder buffer (one
         # Python loop per such plant); all the others keep the vectorised rule above.
@@ -1172,11 +1187,12 @@ class Fleet:
                                   np.concatenate([source, more[1]]),
                                   np.concatenate([seq, more[2]]))
             total = sum(int(part.shape[0]) for part in rows.seq)
+            one_each = False
         if slots.size == 0:
             return
         # Each plant's rows in one run, all runs in one bank call; every column is gathered
         # once, through `source`.
-        runs, parts = _runs(slots)
+        runs, parts = _runs(slots, one_each)
         t = np.concatenate(rows.t)[source]
         Y = np.concatenate(rows.y).reshape(-1, n)[source]
         U = self._inputs(rows)
@@ -1200,7 +1216,8 @@ class Fleet:
         ok_rows = np.flatnonzero(step.ok)
         done = slots[ok_rows]
         # The last applied row of each plant carries what to publish and remember.
-        last = ok_rows[::-1][np.unique(done[::-1], return_index=True)[1]]
+        last = ok_rows if one_each else ok_rows[::-1][np.unique(done[::-1],
+                                                                return_index=True)[1]]
         s_last = slots[last]
         group.x_hat[s_last] = step.x_hat[last]
         group.posterior[s_last] = True
@@ -1210,8 +1227,11 @@ class Fleet:
         group.nis[s_last] = step.nis[last]
         group.t[s_last] = t[last]
         group.last_seq[s_last] = seq[last]
-        self._schedule(group, slots, seq, t, ok_rows, step, now, result.out)
-        np.add.at(group.applied, done, 1)
+        self._schedule(group, slots, seq, t, ok_rows, step, now, result.out, one_each)
+        if one_each:
+            group.applied[done] += 1
+        else:
+            np.add.at(group.applied, done, 1)
         group.dirty[done] = True
         result.applied += int(done.shape[0])
         # Last, once the samples are fully booked: detection only adds to what is published.
@@ -1571,8 +1591,10 @@ class Fleet:
         group.awaiting_x0[first_slots] = False
 
     def _schedule(self, group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
-                  ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing) -> None:
-        """ParamUpdates for this micro-batch's applied rows (`ok_rows`; each plant's in order).
+                  ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing,
+                  one_each: bool = False) -> None:
+        """ParamUpdates for this micro-batch's applied rows (`ok_rows`; each plant's in order;
+        `one_each`: at most one row per plant, in increasing slot order).
 
         A row is due when it is its plant's k-th, 2k-th, … applied sample (k =
         ``publish.every``); the update describes exactly that sample. With a rate limit
@@ -1583,24 +1605,31 @@ class Fleet:
         if ok_rows.size == 0:
             return
         row_slots = slots[ok_rows]
-        by_plant = np.argsort(row_slots, kind="stable")  # each plant's rows stay in seq order
-        sorted_slots = row_slots[by_plant]
-        first = np.ones(sorted_slots.shape[0], dtype=bool)
-        first[1:] = sorted_slots[1:] != sorted_slots[:-1]
-        position = np.arange(sorted_slots.shape[0])
-        rank = position - np.maximum.accumulate(np.where(first, position, 0))
-        count = group.applied[sorted_slots] + rank + 1
-        due = count % group.every[sorted_slots] == 0
-        if not due.any():
-            return
-        rows = ok_rows[by_plant[due]]
+        if one_each:  # each row is its plant's only one: the next applied sample
+            due = (group.applied[row_slots] + 1) % group.every[row_slots] == 0
+            if not due.any():
+                return
+            rows = ok_rows[due]
+        else:
+            by_plant = np.argsort(row_slots, kind="stable")  # each plant's rows in seq order
+            sorted_slots = row_slots[by_plant]
+            first = np.ones(sorted_slots.shape[0], dtype=bool)
+            first[1:] = sorted_slots[1:] != sorted_slots[:-1]
+            position = np.arange(sorted_slots.shape[0])
+            rank = position - np.maximum.accumulate(np.where(first, position, 0))
+            count = group.applied[sorted_slots] + rank + 1
+            due = count % group.every[sorted_slots] == 0
+            if not due.any():
+                return
+            rows = ok_rows[by_plant[due]]
         limited = group.min_interval[slots[rows]] > 0.0
         if limited.any():
             keep = ~limited
             lim_rows = rows[limited]
             lim_slots = slots[lim_rows]
             # The last due row of each rate-limited plant, if its interval has passed.
-            last = lim_rows[::-1][np.unique(lim_slots[::-1], return_index=True)[1]]
+            last = lim_rows if one_each else lim_rows[::-1][np.unique(lim_slots[::-1],
+                                                                      return_index=True)[1]]
             last = last[now - group.last_publish[slots[last]] >= group.min_interval[slots[last]]]
             rows = np.concatenate([rows[keep], last])
         if rows.size == 0:

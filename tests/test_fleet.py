@@ -209,6 +209,51 @@ def test_large_micro_batch_split_over_cores_is_bit_identical(
     assert detectors(split) == detectors(serial)
 
 
+@pytest.mark.parametrize("rate", [None, 10.0])
+def test_one_row_per_plant_matches_the_general_bookkeeping(
+        rate: float | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A micro-batch with at most one row per plant (the usual one of single Samples) takes a
+    shorter bookkeeping path; one more row for one plant sends the same rows through the
+    general path. Next samples, a duplicate, a gap and a NaN, side by side: every plant's
+    state, counters, ParamUpdates and reports are the same either way."""
+    spec = psi_spec(every=3, rate=rate)
+    streams = [device_stream(f"u{i}", seed=300 + i, n_samples=12) for i in range(15)]
+    fast, general = fleet_with(streams, spec), fleet_with(streams, spec)
+    for fleet in (fast, general):
+        fleet.ingest(interleave(streams, range(5)), now=10.0)
+    # per plant, by i % 5: its next sample, an old duplicate, a gap of 3, a NaN in y, the
+    # last applied one again
+    under_test = [[s.sample(5), s.sample(2), s.sample(8), nan_sample(s, 5, "y"), s.sample(4)]
+                  [i % 5] for i, s in enumerate(streams)]
+    extra = streams[0].sample(6)
+    calls: list[int] = []
+    general_rule = Fleet._previous_applied
+    monkeypatch.setattr(Fleet, "_previous_applied", staticmethod(
+        lambda *a: calls.append(1) or general_rule(*a)))
+    results = [fast.ingest(under_test, now=20.0)]
+    assert not calls  # one row per plant: the short path
+    results.append(fast.ingest([extra], now=20.0))
+    both = general.ingest([*under_test, extra], now=20.0)
+    assert calls  # plant u0 twice: the general path
+
+    def published(items: list[IngestResult]) -> list[tuple[str, bytes]]:
+        return sorted((pid, payload) for r in items for pid, _, payload in r.out.params)
+
+    def reported(items: list[IngestResult]) -> list[tuple[str, str, int | None]]:
+        return sorted((pid, rep.code, rep.seq) for r in items for pid, _, rep in r.out.errors)
+
+    assert published(results) == published([both])
+    assert published([both])  # something was due
+    assert reported(results) == reported([both])
+    assert {code for _, code, _ in reported([both])} >= {"gap", "not_finite"}
+    for field in ("applied", "duplicates", "gaps", "rejected", "received"):
+        assert sum(getattr(r, field) for r in results) == getattr(both, field), field
+    for s in streams:
+        assert snap(fast.observer(s.plant_id)) == snap(general.observer(s.plant_id))
+        assert encode(fast.model(s.plant_id), "msgpack") == encode(general.model(s.plant_id),
+                                                                  "msgpack")
+
+
 def _deliver(form: str, streams: Sequence[Stream]) -> Fleet:
     """The same 24 samples per plant, delivered in one of several forms."""
     fleet = fleet_with(streams, psi_spec())
