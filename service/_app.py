@@ -597,7 +597,7 @@ class WyndaService:
                     self._pull()
             rest = next_start - time.perf_counter()
             if rest > 0.0 and not self._stopping.is_set():
-                # A micro-batch costs ≈ 0.3 ms before its first sample (dozens of numpy calls
+                # A micro-batch costs 0.3–0.9 ms before its first sample (numpy calls
                 # on small arrays); started back to back at a moderate load, each would carry
                 # only a few samples, and that fixed cost would keep the worker busy at any
                 # rate (measured at 20,000 samples/s: 84 % of a core, 70 % with a 1 ms linger).
