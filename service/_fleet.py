@@ -45,7 +45,7 @@ import itertools
 import json
 import math
 from collections import OrderedDict, deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar, Final, NamedTuple, cast
@@ -544,8 +544,13 @@ class Fleet:
     * ErrorReports: ``error_reports_per_s`` per plant with bursts of ``error_burst``; for
       samples of unknown plants the same per id (the last 4096 ids remembered), and at most
       ``unknown_reports_per_s`` (bursts of ``unknown_burst``) for all unknown ids together, so
-      that a stream of ever new ids cannot turn every message into a published report.
-      Every refused sample is counted whether reported or not.
+      that a stream of ever new ids cannot turn every message into a published report;
+      and at most ``reports_per_s`` (bursts of ``reports_burst``) for all registered plants
+      together. Per plant alone, 10⁴ plants could ask for 2·10⁴ reports a second — exactly
+      when the service is overloaded and dropping, every plant's next sample has a gap —
+      and building, encoding and putting them (≈ 25 µs each) took a fifth of the worker in
+      `bench/soak.py`'s overloaded phase. Every refused sample is counted whether reported
+      or not.
 
     Reordering (``reorder_window_s`` > 0; 0, the default here, applies a jump at once): a
     sample whose seq is more than one above its plant's watermark is not applied but held in
@@ -565,6 +570,7 @@ class Fleet:
                  error_burst: int = 5, register_rate_per_s: float = 1000.0,
                  register_burst: int = 10_000, max_state_bytes: int = 4 * 1024**3,
                  unknown_reports_per_s: float = 20.0, unknown_burst: int = 100,
+                 reports_per_s: float = 1000.0, reports_burst: int = 2000,
                  reorder_window_s: float = 0.0, reorder_max_samples: int = 4096,
                  reorder_max_bytes: int = 64 * 1024**2) -> None:
         for name, value in (("max_plants", max_plants), ("error_reports_per_s",
@@ -574,6 +580,7 @@ class Fleet:
                             ("max_state_bytes", max_state_bytes),
                             ("unknown_reports_per_s", unknown_reports_per_s),
                             ("unknown_burst", unknown_burst),
+                            ("reports_per_s", reports_per_s), ("reports_burst", reports_burst),
                             ("reorder_max_samples", reorder_max_samples),
                             ("reorder_max_bytes", reorder_max_bytes)):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -593,6 +600,9 @@ class Fleet:
         self.unknown_burst = float(unknown_burst)
         self._register_bucket: TokenBucket | None = None  # made at the first timed register
         self._unknown_bucket: TokenBucket | None = None  # every unknown id's reports together
+        self.reports_rate = reports_per_s
+        self.reports_burst = float(reports_burst)
+        self._reports_bucket: TokenBucket | None = None  # every registered plant's together
         self.plants: dict[str, Plant] = {}
         self.groups: dict[tuple[int, int], _Group] = {}  # a group goes with its last plant
         # Ψ groups (library, dt) by key, with how many plants use each: freed with the last.
@@ -950,9 +960,12 @@ class Fleet:
 
     # --- errors -----------------------------------------------------------------------------
 
-    def _reject(self, plant: Plant | None, plant_id: str, report: ErrorReport, now: float,
+    def _reject(self, plant: Plant | None, plant_id: str,
+                report: ErrorReport | Callable[[], ErrorReport], now: float,
                 out: Outgoing) -> None:
-        """Count a rejected message and queue its report unless the plant's rate is spent."""
+        """Count a rejected message and queue its report unless the plant's rate or the
+        budget it shares is spent (`report` may be a function that builds it: then it is
+        only built when it goes out)."""
         if plant is not None:
             plant.rejected += 1
             self.dirty.add(plant.plant_id)
@@ -984,9 +997,21 @@ class Fleet:
             )
         else:
             return
-        if plant is None and not self._unknown_budget(plant_id, now):
+        if plant is None:
+            if not self._unknown_budget(plant_id, now):
+                return
+        elif not self._shared_budget(now):
             return
-        out.errors.append((plant_id, fmt, report))
+        out.errors.append((plant_id, fmt, report if isinstance(report, ErrorReport)
+                           else report()))
+
+    def _shared_budget(self, now: float) -> bool:
+        """Whether the budget of reports that all registered plants share allows one more
+        (past it nothing is published, not even a rate_limited notice)."""
+        shared = self._reports_bucket
+        if shared is None:
+            shared = self._reports_bucket = TokenBucket(self.reports_burst, now)
+        return shared.take(self.reports_rate, self.reports_burst, max(now, shared.stamp))
 
     def _unknown_budget(self, plant_id: str, now: float) -> bool:
         """Whether a report for an unknown plant may go out: its id is a plant id (else it
@@ -1559,7 +1584,8 @@ class Fleet:
 
     def _reject_gap(self, plant: Plant, first: int, missing: int, now: float,
                     out: Outgoing) -> None:
-        self._reject(plant, plant.plant_id, ErrorReport(
+        # (built only if it goes out: under overload nearly every applied sample has a gap)
+        self._reject(plant, plant.plant_id, lambda: ErrorReport(
             code="gap", plant_id=plant.plant_id, seq=first, field="seq",
             message=f"{missing} sample(s) missing before seq {first}; applied from there",
             expected="consecutive sequence numbers", received=f"seq {first}",

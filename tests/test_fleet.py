@@ -547,6 +547,29 @@ def test_error_reports_are_rate_limited_per_plant() -> None:
     assert fleet.model("noisy").rejected == 125
 
 
+def test_all_plants_share_one_budget_of_error_reports() -> None:
+    """Each plant's own rate aside, all registered plants together get at most
+    `reports_per_s` reports a second (bursts of `reports_burst`): 50 plants whose next sample
+    has a gap (an overloaded service drops messages of every plant) get 20 reports at once,
+    10 more a second later; every gap is counted either way."""
+    spec = psi_spec()
+    streams = [device_stream(f"g{i}", seed=400 + i, n_samples=12) for i in range(50)]
+    fleet = fleet_with(streams, spec, reports_per_s=10.0, reports_burst=20)
+    fleet.ingest(interleave(streams, range(2)), now=0.0)
+    first = fleet.ingest([s.sample(5) for s in streams], now=0.0)  # 3 missing each
+    assert (first.applied, first.gaps) == (50, 150)
+    assert [r.code for r in reports(first)] == ["gap"] * 20
+    second = fleet.ingest([s.sample(9) for s in streams], now=1.0)
+    assert (second.applied, second.gaps) == (50, 150)
+    assert [r.code for r in reports(second)] == ["gap"] * 10
+    for s in streams:
+        model = fleet.model(s.plant_id)
+        assert (model.gaps, model.rejected, model.samples_applied) == (6, 0, 4)
+    # unknown ids have their own budget: not spent by the registered plants
+    unknown = fleet.ingest([("nobody", streams[0].sample(10)[1], MSGPACK_ENCODING)], now=1.0)
+    assert [r.code for r in reports(unknown)] == ["unknown_plant"]
+
+
 # --------------------------------------------------------------------------- publishing
 
 
