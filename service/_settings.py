@@ -376,10 +376,9 @@ def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
     Without ``zenoh_config`` the session starts from Zenoh's defaults with multicast scouting
     off (a service should join the routers it is told about, not whatever answers on the LAN)
     and batches of at most `LINK_BATCH_BYTES`, `LINK_DATA_QUEUE_BATCHES` of them queued per
-    link, then takes mode, listen and connect from the
-    settings. With a file, the file is the base and only the mode/listen/connect the user set
-    explicitly (any layer but the defaults) replace its values, so a file's own endpoints are
-    not clobbered by our defaults.
+    link, then takes mode, listen and connect from the settings. With a file, the file is the
+    base and only the mode/listen/connect the user set explicitly (any layer but the defaults)
+    replace its values, so a file's own endpoints are not clobbered by our defaults.
 
     Raises:
         ConfigError: the Zenoh file cannot be loaded, or Zenoh rejects a value (a malformed
