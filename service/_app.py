@@ -107,12 +107,16 @@ _LOST_IDS: Final = 65_536  # distinct plant ids of dropped samples remembered un
 _WRITE_SLICE: Final = 128  # plants per SQLite transaction of a checkpoint
 _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice took
 _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
-# The worker encodes a periodic checkpoint between micro-batches (see `_encode_some`): in
-# steps of this many plants, for at least _ENCODE_MIN_S a loop and at least _ENCODE_SHARE of
-# the time its micro-batch took (a 10⁴-plant checkpoint is ≈ 0.5 s of encoding).
-_ENCODE_STEP: Final = 16
-_ENCODE_MIN_S: Final = 0.001
-_ENCODE_SHARE: Final = 0.25
+# The worker encodes a periodic checkpoint between micro-batches (see `_encode_budget`), in
+# steps of _ENCODE_STEP plants, paced to end within _ENCODE_SPREAD of the snapshot interval
+# (a 10⁴-plant checkpoint is 0.5–0.9 s of encoding); _ENCODE_COST_S per plant is the first
+# guess of that cost, then measured.
+_ENCODE_STEP: Final = 4
+_ENCODE_SPREAD: Final = 0.5
+_ENCODE_SHARE_MIN: Final = 0.05
+_ENCODE_SHARE_MAX: Final = 1.0
+_ENCODE_IDLE_S: Final = 0.001
+_ENCODE_COST_S: Final = 60e-6
 # `_release_freed_memory`: every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak of
 # _TRIM_AFTER_DEPTH messages (each trim: ≤ 9 ms measured, with a full 200,000-message queue)
 _TRIM_EVERY_S: Final = 10.0
@@ -243,6 +247,8 @@ class WyndaService:
         # next one to copy and encode; encoded rows wait in `_encoded` until a transaction's
         # worth is ready.
         self._saving: tuple[list[str], int] | None = None
+        self._saving_until = 0.0  # when the checkpoint being encoded should be done
+        self._encode_cost = _ENCODE_COST_S  # encoding seconds per plant, measured
         self._encoded: list[EncodedRow] = []
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
@@ -637,9 +643,10 @@ class WyndaService:
                     due = self.fleet.take_dirty(every=full)
                 if due:
                     self._saving = (due, 0)
+                    self._saving_until = now + _ENCODE_SPREAD * s.snapshot_interval_s
             if self._saving is not None:
-                self._encode_some(max(_ENCODE_MIN_S,
-                                      _ENCODE_SHARE * (time.perf_counter() - began)))
+                self._encode_some(self._encode_budget(time.perf_counter() - began, now,
+                                                      busy=bool(messages)))
             if now >= log_due:
                 log_due = now + s.stats_interval_s
                 t0, received0, applied0 = last_log
@@ -780,6 +787,24 @@ class WyndaService:
         """A periodic checkpoint is being saved and the writer is not behind with it."""
         return self._saving is not None and self._writes.qsize() < _WRITES_AHEAD
 
+    def _encode_budget(self, batch_s: float, now: float, *, busy: bool) -> float:
+        """How long this loop of the worker encodes the checkpoint: after a micro-batch that
+        took `batch_s`, the share of it that the rest of the checkpoint needs to be done by
+        `_saving_until` at the measured cost per plant (between `_ENCODE_SHARE_MIN` and
+        `_ENCODE_SHARE_MAX`); after a loop without samples, `_ENCODE_IDLE_S`.
+
+        Why paced: a fixed quarter of each micro-batch, at least 1 ms, finished a 10⁴-plant
+        checkpoint in about 1.5 s at 70k single samples/s, and for that time saturated a worker
+        ≈ 85 % busy already: the ParamUpdate latency p99 of 8 s phases was 24–149 ms (12–13 ms
+        in phases without a checkpoint); paced, 6–19 ms (docs/ARCHITECTURE.md)."""
+        if not busy:
+            return _ENCODE_IDLE_S
+        assert self._saving is not None
+        due, start = self._saving
+        rest_s = (len(due) - start) * self._encode_cost
+        share = rest_s / max(self._saving_until - now, batch_s, 1e-3)
+        return min(max(share, _ENCODE_SHARE_MIN), _ENCODE_SHARE_MAX) * batch_s
+
     def _encode_some(self, budget_s: float) -> None:
         """Worker: copy and encode the next plants of the periodic checkpoint for about
         `budget_s`, and hand the writer a transaction's worth (`_WRITE_SLICE` plants) at a
@@ -791,7 +816,7 @@ class WyndaService:
         of RSS at 10⁴ plants for the second it took). Each plant is saved as it was at its
         piece's copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
-        Encoding is Python work under the GIL (≈ 50 µs a plant). On the writer thread it
+        Encoding is Python work under the GIL (50–120 µs a plant). On the writer thread it
         competed with the worker for the GIL: every time the worker released it (a compiled
         kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
         checkpoint slowed the worker several-fold for a second and put its stall in the
@@ -801,7 +826,8 @@ class WyndaService:
         if self._saving is None or not self._may_encode():
             return
         due, start = self._saving
-        deadline = time.perf_counter() + budget_s
+        began, first = time.perf_counter(), start
+        deadline = began + budget_s
         try:
             while start < len(due) and time.perf_counter() < deadline:
                 stop = min(start + _ENCODE_STEP, len(due))
@@ -816,6 +842,9 @@ class WyndaService:
             self._full_checkpoint = True
             self._saving, self._encoded = None, []
             return
+        if start > first:  # (a moving mean: the cost per plant changes with the fleet)
+            spent = (time.perf_counter() - began) / (start - first)
+            self._encode_cost = 0.8 * self._encode_cost + 0.2 * spent
         done = start >= len(due)
         self._saving = None if done else (due, start)
         if (done and self._encoded) or len(self._encoded) >= _WRITE_SLICE:

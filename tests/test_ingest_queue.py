@@ -135,3 +135,23 @@ def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path
 def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValidationError, match="queue_max_bytes"):
         ServiceSettings(data_dir=tmp_path, queue_max_bytes=limits.MAX_PAYLOAD_BYTES - 1)
+
+
+def test_checkpoint_encoding_is_paced_to_its_deadline(tmp_path: Path) -> None:
+    """Between busy micro-batches the worker encodes the share of its time that the rest of
+    the checkpoint needs by its deadline (at the measured cost per plant), within
+    [_ENCODE_SHARE_MIN, _ENCODE_SHARE_MAX]; after an idle loop, a fixed _ENCODE_IDLE_S."""
+    svc = _service(tmp_path)
+    svc._saving = ([f"p{i}" for i in range(10_000)], 2_000)  # 8,000 plants to go
+    svc._encode_cost = 1e-4  # 0.8 s of encoding left
+    svc._saving_until = 104.0
+    # 4 s left: a fifth of each micro-batch's time
+    assert svc._encode_budget(0.002, 100.0, busy=True) == pytest.approx(0.2 * 0.002)
+    # plenty of time: no less than the minimum share
+    svc._saving_until = 1000.0
+    assert svc._encode_budget(0.002, 100.0, busy=True) == pytest.approx(
+        _app._ENCODE_SHARE_MIN * 0.002)
+    # past the deadline: at most as long as the micro-batch took
+    assert svc._encode_budget(0.002, 2000.0, busy=True) == pytest.approx(
+        _app._ENCODE_SHARE_MAX * 0.002)
+    assert svc._encode_budget(0.002, 100.0, busy=False) == _app._ENCODE_IDLE_S
