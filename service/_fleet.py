@@ -513,6 +513,15 @@ class Checkpoint:
         return [entry.record() for entry in self.entries]
 
 
+def _last_of_each(rows: np.ndarray, row_slots: np.ndarray, one_each: bool) -> np.ndarray:
+    """The last of `rows` of each plant (`row_slots[i]` is row i's plant, each plant's rows in
+    order), in increasing slot order; `one_each`: no plant has two rows, and they are in
+    increasing slot order already."""
+    if one_each:
+        return rows
+    return rows[::-1][np.unique(row_slots[::-1], return_index=True)[1]]
+
+
 def _runs(slots: np.ndarray, one_each: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """Each plant's run of rows, given rows grouped by plant (`slots`, each plant's rows
     together; `one_each`: every row a plant of its own): (run bounds, part bounds or None).
@@ -599,10 +608,12 @@ class Fleet:
         self.unknown_rate = unknown_reports_per_s
         self.unknown_burst = float(unknown_burst)
         self._register_bucket: TokenBucket | None = None  # made at the first timed register
-        self._unknown_bucket: TokenBucket | None = None  # every unknown id's reports together
         self.reports_rate = reports_per_s
         self.reports_burst = float(reports_burst)
-        self._reports_bucket: TokenBucket | None = None  # every registered plant's together
+        # The report budgets shared by every unknown id and by every registered plant: full
+        # at their first use (a stamp of -inf refills any bucket to its burst).
+        self._unknown_bucket = TokenBucket(self.unknown_burst, -math.inf)
+        self._reports_bucket = TokenBucket(self.reports_burst, -math.inf)
         self.plants: dict[str, Plant] = {}
         self.groups: dict[tuple[int, int], _Group] = {}  # a group goes with its last plant
         # Ψ groups (library, dt) by key, with how many plants use each: freed with the last.
@@ -1009,8 +1020,6 @@ class Fleet:
         """Whether the budget of reports that all registered plants share allows one more
         (past it nothing is published, not even a rate_limited notice)."""
         shared = self._reports_bucket
-        if shared is None:
-            shared = self._reports_bucket = TokenBucket(self.reports_burst, now)
         return shared.take(self.reports_rate, self.reports_burst, max(now, shared.stamp))
 
     def _unknown_budget(self, plant_id: str, now: float) -> bool:
@@ -1021,8 +1030,6 @@ class Fleet:
         if plant_id not in self._unknown:  # only ids that are plant ids have a limiter
             return False
         shared = self._unknown_bucket
-        if shared is None:
-            shared = self._unknown_bucket = TokenBucket(self.unknown_burst, now)
         return shared.take(self.unknown_rate, self.unknown_burst, max(now, shared.stamp))
 
     # --- ingest -----------------------------------------------------------------------------
@@ -1241,8 +1248,7 @@ class Fleet:
         ok_rows = np.flatnonzero(step.ok)
         done = slots[ok_rows]
         # The last applied row of each plant carries what to publish and remember.
-        last = ok_rows if one_each else ok_rows[::-1][np.unique(done[::-1],
-                                                                return_index=True)[1]]
+        last = _last_of_each(ok_rows, done, one_each)
         s_last = slots[last]
         group.x_hat[s_last] = step.x_hat[last]
         group.posterior[s_last] = True
@@ -1253,10 +1259,7 @@ class Fleet:
         group.t[s_last] = t[last]
         group.last_seq[s_last] = seq[last]
         self._schedule(group, slots, seq, t, ok_rows, step, now, result.out, one_each)
-        if one_each:
-            group.applied[done] += 1
-        else:
-            np.add.at(group.applied, done, 1)
+        np.add.at(group.applied, done, 1)
         group.dirty[done] = True
         result.applied += int(done.shape[0])
         # Last, once the samples are fully booked: detection only adds to what is published.
@@ -1654,8 +1657,7 @@ class Fleet:
             lim_rows = rows[limited]
             lim_slots = slots[lim_rows]
             # The last due row of each rate-limited plant, if its interval has passed.
-            last = lim_rows if one_each else lim_rows[::-1][np.unique(lim_slots[::-1],
-                                                                      return_index=True)[1]]
+            last = _last_of_each(lim_rows, lim_slots, one_each)
             last = last[now - group.last_publish[slots[last]] >= group.min_interval[slots[last]]]
             rows = np.concatenate([rows[keep], last])
         if rows.size == 0:
