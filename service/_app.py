@@ -486,13 +486,15 @@ class WyndaService:
         """Take queued messages, oldest first: up to `limit` of them, and no more once their
         payloads reach `byte_limit` (at least one message).
 
-        The byte bound keeps a micro-batch's arrays small: the bank's outputs alone take
-        ≈ 750 B per (2, 6) sample, so 8,192 SampleBatches of 100 would need ≈ 600 MB of fresh
-        temporaries. Measured in process (1,000 plants, batches of 100): 2.6 µs a sample with
-        8,192-message micro-batches, 1.2–1.4 µs with 0.5–4 MiB ones (page faults and cache).
-        Not smaller by default: under overload, short micro-batches make the worker pull (and
-        drop) more often, which un-throttles the devices and leaves it less CPU (soak phase 2:
-        1 MiB 96–152k samples/s applied, 4 MiB 174k, unbounded 211k)."""
+        The byte bound keeps a micro-batch's arrays small: a (2, 6) sample with Ψ is ≈ 125 B
+        on the wire and ≈ 0.5 kB of temporaries in the worker (columns, Ψ gathered, the bank's
+        stream outputs), so 8,192 SampleBatches of 100 would need ≈ 400 MB of them. Measured
+        in process (1,000 plants, batches of 100, when the bank still wrote out all its
+        outputs): 2.6 µs a sample with 8,192-message micro-batches, 1.2–1.4 µs with 0.5–4 MiB
+        ones (page faults and cache). Not smaller by default: under overload, short
+        micro-batches make the worker pull (and drop) more often, which un-throttles the
+        devices and leaves it less CPU (soak phase 2: 1 MiB 96–152k samples/s applied, 4 MiB
+        174k, unbounded 211k)."""
         queue = self._queue
         popleft = queue.popleft
         messages: list[tuple[str, bytes, str]] = []

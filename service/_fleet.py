@@ -71,13 +71,13 @@ from schemas.messages import (
 )
 from service._store import PlantRecord
 from service.engine import (
-    BankStepResult,
     DriftBank,
     DriftConfig,
     DriftEvent,
     NumericalError,
     ObserverBank,
     SnapshotError,
+    StreamStepResult,
     WyNDAObserver,
 )
 from service.engine._bank import run_bounds
@@ -1620,7 +1620,7 @@ class Fleet:
         group.awaiting_x0[first_slots] = False
 
     def _schedule(self, group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
-                  ok_rows: np.ndarray, step: BankStepResult, now: float, out: Outgoing,
+                  ok_rows: np.ndarray, step: StreamStepResult, now: float, out: Outgoing,
                   one_each: bool = False) -> None:
         """ParamUpdates for this micro-batch's applied rows (`ok_rows`; each plant's in order;
         `one_each`: at most one row per plant, in increasing slot order).

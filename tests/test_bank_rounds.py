@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from schemas.errors import InvalidArgumentError
-from service.engine import BankStepResult, ObserverBank, WyNDAObserver
+from service.engine import BankStepResult, ObserverBank, StreamStepResult, WyNDAObserver
+from service.engine._layout import STREAM_FIELDS
 
 N, P = 2, 6
 OUTPUTS = ("theta_hat", "x_hat", "theta_std", "innovation", "nis", "ok")
@@ -447,7 +448,8 @@ def as_rounds(slots: np.ndarray, runs: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def merged(rounds: list[BankStepResult]) -> dict[str, np.ndarray]:
     """The per-round results' OUTPUTS, concatenated in round order."""
-    return {name: np.concatenate([getattr(r, name) for r in rounds]) for name in OUTPUTS}
+    return {name: np.concatenate([getattr(r, name) for r in rounds])
+            for name in (*OUTPUTS, *STREAM_FIELDS)}
 
 
 RUN_SCENARIOS = {
@@ -480,9 +482,24 @@ def test_step_runs_equals_step_rounds(name: str, split: int | None) -> None:
         want = merged(step_by_round(oracle, S[order], Y[order], Psi[order], bounds))
         assert got.ok.all()
         assert got.slots.tolist() == S.tolist()
-        for field in OUTPUTS:
+        for field in (*STREAM_FIELDS, "ok"):
             assert raw(getattr(got, field)[order]) == raw(want[field]), field
         assert state_bytes(bank) == state_bytes(oracle)
+
+
+def test_stream_result_holds_exactly_the_stream_fields() -> None:
+    """The stream result's arrays are the layout's STREAM_FIELDS, no more (what the kernel
+    writes out) and no fewer (what the Fleet and the detector read)."""
+    arrays = [f for f in StreamStepResult.__dataclass_fields__ if f not in (
+        "slots", "ok", "errors", "row_errors")]
+    assert arrays == list(STREAM_FIELDS)
+    bank, _, slots = twin_banks(3)
+    S, Y, Psi, runs = runs_data(slots, [2, 1, 3], seed=5)
+    got = bank.step_runs_unchecked(S, Y, Psi, runs)
+    assert isinstance(got, StreamStepResult)
+    shapes = {name: getattr(got, name).shape for name in STREAM_FIELDS}
+    assert shapes == {"x_hat": (6, N), "theta_hat": (6, P), "theta_std": (6, P),
+                      "innovation": (6, N), "nis": (6,), "Gamma": (6, N, P), "K_x": (6, N, N)}
 
 
 def test_step_runs_bad_row_mid_run() -> None:
@@ -500,6 +517,6 @@ def test_step_runs_bad_row_mid_run() -> None:
     assert np.flatnonzero(~got.ok).tolist() == sorted(bad)
     assert sorted(got.row_errors) == sorted(bad)
     assert sorted(got.errors) == sorted(int(S[row]) for row in bad)
-    for field in OUTPUTS:
+    for field in (*STREAM_FIELDS, "ok"):
         assert raw(getattr(got, field)[order]) == raw(want[field]), field
     assert state_bytes(bank) == state_bytes(oracle)

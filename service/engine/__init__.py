@@ -5,7 +5,7 @@ of one shape together; `DriftBank` watches a bank's plants for parameter changes
 The recursion itself lives in `_kernel.py`.
 """
 
-from service.engine._bank import BankStepResult, ObserverBank
+from service.engine._bank import BankStepResult, ObserverBank, StreamStepResult
 from service.engine._drift import DETECTORS, DriftBank, DriftConfig, DriftEvent
 from service.engine._errors import EngineError, NumericalError, SnapshotError
 from service.engine._observer import (
@@ -29,6 +29,7 @@ __all__ = [
     "ObserverHistory",
     "ObserverState",
     "SnapshotError",
+    "StreamStepResult",
     "Variant",
     "WyNDAObserver",
 ]

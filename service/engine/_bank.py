@@ -30,7 +30,7 @@ from service.engine._layout import CFG_LAMBDA_THETA, CFG_SAFEGUARDS, CFG_TRACE_C
 from service.engine._observer import WyNDAObserver, snapshot_of_rows, status_error
 from service.engine._reference import step_plain
 
-__all__ = ["BankStepResult", "ObserverBank", "run_bounds"]
+__all__ = ["BankStepResult", "ObserverBank", "StreamStepResult", "run_bounds"]
 
 
 def run_bounds(slots: np.ndarray) -> np.ndarray:
@@ -39,6 +39,20 @@ def run_bounds(slots: np.ndarray) -> np.ndarray:
     new_plant = np.ones(slots.shape[0], dtype=bool)
     new_plant[1:] = slots[1:] != slots[:-1]
     return np.append(np.flatnonzero(new_plant), slots.shape[0])
+
+
+_Blocks = tuple[tuple[str, int, int, tuple[int, ...]], ...]
+
+
+def _blocks(fields: tuple[tuple[str, int, tuple[int, ...]], ...]) -> _Blocks:
+    """(name, start, stop, shape) of each output column block, computed once per bank:
+    building them per call was most of a small bank's step time (~13 np.prod calls)."""
+    return tuple((name, start, start + math.prod(shape), shape) for name, start, shape in fields)
+
+
+def _views(outs: np.ndarray, blocks: _Blocks) -> dict[str, np.ndarray]:
+    m = outs.shape[0]
+    return {name: outs[:, start:stop].reshape((m, *shape)) for name, start, stop, shape in blocks}
 
 
 @dataclass(slots=True)
@@ -73,6 +87,25 @@ class BankStepResult:
             raise error
 
 
+@dataclass(slots=True)
+class StreamStepResult:
+    """What `ObserverBank.step_runs_unchecked` returns: the `BankStepResult` fields a streaming
+    caller reads from each row (`_layout.STREAM_FIELDS`), with the same values; the
+    covariances, Kθ and the predictions are not written out."""
+
+    slots: np.ndarray
+    ok: np.ndarray
+    x_hat: np.ndarray
+    theta_hat: np.ndarray
+    theta_std: np.ndarray
+    innovation: np.ndarray
+    nis: np.ndarray
+    Gamma: np.ndarray
+    K_x: np.ndarray
+    errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
+    row_errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
+
+
 class ObserverBank:
     """B observers of one shape in arrays (B, ·); see the module docstring.
 
@@ -89,8 +122,10 @@ class ObserverBank:
         self._offsets = self._layout.offsets()
         # (name, start, stop, shape) of each output column block, computed once: building them
         # per call was most of a small bank's step time (~13 np.prod calls).
-        self._output_blocks = tuple((name, start, start + math.prod(shape), shape)
-                                    for name, start, shape in self._layout.output_fields())
+        self._output_blocks = _blocks(self._layout.output_fields())
+        self._stream_blocks = _blocks(self._layout.stream_fields())
+        self._all_columns = np.arange(self._layout.output_size, dtype=np.int64)
+        self._stream_columns = self._layout.stream_columns()
         self._scratch = _kernel.scratch_rows(n, p)
         self._states = np.zeros((capacity, self._layout.state_size))
         self._configs = np.zeros((capacity, self._layout.config_size))
@@ -243,7 +278,8 @@ class ObserverBank:
               free: list[int]) -> ObserverBank:
         twin = ObserverBank.__new__(ObserverBank)
         twin._layout, twin._offsets = self._layout, self._offsets
-        twin._output_blocks = self._output_blocks
+        twin._output_blocks, twin._stream_blocks = self._output_blocks, self._stream_blocks
+        twin._all_columns, twin._stream_columns = self._all_columns, self._stream_columns
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
         twin._states, twin._configs, twin._occupied, twin._free = states, configs, occupied, free
         return twin
@@ -280,14 +316,15 @@ class ObserverBank:
         by_plant = np.argsort(slot_array, kind="stable")
         grouped = slot_array[by_plant]
         grouped_outs, grouped_status = self._step_runs(
-            grouped, Y_arr[by_plant], Psi_arr[by_plant], run_bounds(grouped), None)
+            grouped, Y_arr[by_plant], Psi_arr[by_plant], run_bounds(grouped), None,
+            self._all_columns)
         outs, status = np.empty_like(grouped_outs), np.empty_like(grouped_status)
         outs[by_plant], status[by_plant] = grouped_outs, grouped_status  # back to round order
         return self._result(slot_array, Y_arr, Psi_arr, outs, status)
 
     def step_runs_unchecked(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
                             runs: np.ndarray, parts: np.ndarray | None = None
-                            ) -> BankStepResult:
+                            ) -> StreamStepResult:
         """Several samples per plant, grouped by plant: rows ``runs[i]:runs[i+1]`` are all of
         one plant's rows, to be applied in row order, and no plant has two runs.
 
@@ -303,16 +340,25 @@ class ObserverBank:
         (m, n) and `Psi` (m, n, p) float64. Wrong arrays here corrupt the bank: never pass
         anything from outside. `parts`: int64 bounds of runs,
         ``runs[parts[q]:parts[q+1]]`` being group q, to be stepped concurrently (see
-        `_parallel.py`); None: one loop."""
-        outs, status = self._step_runs(slots, Y, Psi, runs, parts)
-        return self._result(slots, Y, Psi, outs, status)
+        `_parallel.py`); None: one loop.
+
+        Only the outputs of `StreamStepResult` are written out: at (2, 6) 33 floats a row of
+        94, which took a third off the stepping and detection of a micro-batch of 30,000 rows
+        (the rows the detector then reads are that much narrower too)."""
+        outs, status = self._step_runs(slots, Y, Psi, runs, parts, self._stream_columns)
+        ok, errors, row_errors = self._errors(slots, Y, Psi, outs, status)
+        views = _views(outs, self._stream_blocks)
+        return StreamStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
+                                **views)
 
     def _step_runs(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, runs: np.ndarray,
-                   parts: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """`step_runs_unchecked`'s outputs and status rows, before `_result` reads them."""
+                   parts: np.ndarray | None, columns: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """The output rows (`columns` of the full output row) and status of
+        `step_runs_unchecked`, before they are read."""
         m = int(slots.shape[0])
         n, p, lay = self.n_states, self.n_params, self._layout
-        outs = np.empty((m, lay.output_size))
+        outs = np.empty((m, columns.shape[0]))
         status = np.empty(m, dtype=np.int64)
         lengths = np.diff(runs)
         run_slots = slots[runs[:-1]]
@@ -324,20 +370,20 @@ class ObserverBank:
                 sub_outs = np.empty((rows.shape[0], lay.output_size))
                 sub_status = np.empty(rows.shape[0], dtype=np.int64)
                 self._step_into(slots[rows], Y[rows], Psi[rows], sub_outs, sub_status)
-                outs[rows], status[rows] = sub_outs, sub_status
+                outs[rows], status[rows] = sub_outs[:, columns], sub_status
             return outs, status
         # Within each part the runs longest first (what the kernel's blocks need).
         longest = int(lengths.max(initial=0)) + 1
         if parts is None:
             order = np.argsort(-lengths, kind="stable")
             _kernel.step_bank_runs(n, p, self._offsets, self._states, self._configs, run_slots,
-                                   runs, order, Y, Psi, outs, status, self._scratch)
+                                   runs, order, Y, Psi, outs, columns, status, self._scratch)
         else:
             part_of = np.repeat(np.arange(parts.shape[0] - 1), np.diff(parts))
             order = np.argsort(part_of * longest + (longest - lengths), kind="stable")
             _kernel.step_bank_runs_parts(n, p, self._offsets, self._states, self._configs,
-                                         run_slots, runs, order, Y, Psi, outs, status,
-                                         self._scratch, parts)
+                                         run_slots, runs, order, Y, Psi, outs, columns,
+                                         status, self._scratch, parts)
         return outs, status
 
     def _checked_slots(self, slots: np.ndarray, bounds: np.ndarray) -> np.ndarray:
@@ -369,6 +415,17 @@ class ObserverBank:
 
     def _result(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray,
                 status: np.ndarray) -> BankStepResult:
+        ok, errors, row_errors = self._errors(slots, Y, Psi, outs, status)
+        return BankStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
+                              **_views(outs, self._output_blocks))
+
+    @staticmethod
+    def _errors(slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray,
+                status: np.ndarray) -> tuple[np.ndarray, dict[int, InvalidArgumentError
+                                                               | NumericalError],
+                                             dict[int, InvalidArgumentError | NumericalError]]:
+        """Which rows committed; the rejected ones' outputs set to NaN and their errors, by
+        slot and by row."""
         ok = status == _kernel.STATUS_OK
         errors: dict[int, InvalidArgumentError | NumericalError] = {}
         row_errors: dict[int, InvalidArgumentError | NumericalError] = {}
@@ -378,11 +435,7 @@ class ObserverBank:
                 int(status[row]), Y[row], Psi[row], f"Y[{row}]", f"Psi[{row}]"
             )
             errors.setdefault(int(slots[row]), row_errors[row])
-        m = slots.shape[0]
-        views = {name: outs[:, start:stop].reshape((m, *shape))
-                 for name, start, stop, shape in self._output_blocks}
-        return BankStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
-                              **views)
+        return ok, errors, row_errors
 
     def _step_into(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray,
                    status: np.ndarray) -> None:

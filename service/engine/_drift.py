@@ -81,7 +81,7 @@ import numpy as np
 
 from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
-from service.engine._bank import BankStepResult, ObserverBank
+from service.engine._bank import BankStepResult, ObserverBank, StreamStepResult
 from service.engine._errors import SnapshotError
 
 __all__ = ["DETECTORS", "DriftBank", "DriftConfig", "DriftEvent"]
@@ -641,7 +641,8 @@ class DriftBank:
         self._saved_lambda.pop(slot, None)
         self._reset_row(slot)
 
-    def update(self, bank: ObserverBank, slots: np.ndarray, step: BankStepResult,
+    def update(self, bank: ObserverBank, slots: np.ndarray,
+               step: BankStepResult | StreamStepResult,
                seq: np.ndarray, t: np.ndarray, Y: np.ndarray, Psi: np.ndarray
                ) -> list[DriftEvent]:
         """Run detection on the rows of `step` (rows in round order, as given to
@@ -659,8 +660,9 @@ class DriftBank:
         if not isinstance(bank, ObserverBank) or (bank.n_states, bank.n_params) != (n, p):
             raise InvalidArgumentError("bank", f"an ObserverBank of shape {(n, p)}",
                                        type(bank).__name__)
-        if not isinstance(step, BankStepResult):
-            raise InvalidArgumentError("step", "a BankStepResult", type(step).__name__)
+        if not isinstance(step, BankStepResult | StreamStepResult):
+            raise InvalidArgumentError("step", "a BankStepResult or StreamStepResult",
+                                       type(step).__name__)
         slot_arr = np.asarray(slots)
         m = int(step.slots.shape[0])
         if slot_arr.shape != (m,) or slot_arr.dtype.kind not in "iu" or not np.array_equal(
@@ -680,7 +682,8 @@ class DriftBank:
         return self.update_unchecked(bank, slot_arr.astype(np.int64), step,
                                      seq_arr.astype(np.float64), t_arr, Y_arr, Psi_arr)
 
-    def update_unchecked(self, bank: ObserverBank, slots: np.ndarray, step: BankStepResult,
+    def update_unchecked(self, bank: ObserverBank, slots: np.ndarray,
+                         step: BankStepResult | StreamStepResult,
                          seq: np.ndarray, t: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
                          parts: np.ndarray | None = None) -> list[DriftEvent]:
         """`update` without its argument checks, for a caller that built every array itself

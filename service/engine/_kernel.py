@@ -1032,8 +1032,8 @@ def step_bank(  # pragma: no cover - compiled
 def _step_run_range(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
     run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
-    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int, first: int,
-    last: int,
+    Psi: np.ndarray, outs: np.ndarray, cols: np.ndarray, status: np.ndarray, n_scratch: int,
+    first: int, last: int,
 ) -> None:
     """Runs ``order[first:last]``, `BLOCK` of them at a time, each in a lane of its own.
 
@@ -1045,14 +1045,16 @@ def _step_run_range(  # pragma: no cover - compiled
     The runs of the range must be sorted longest first, so that the lanes still stepping are
     always the block's first ones and `_step_block` needs no mask. A lane's X only changes on
     a committed step, so the scatter at the end writes back exactly the committed states.
+    Column k of an output row is column ``cols[k]`` of the full output row (`_layout.py`: all
+    of them, or just the stream outputs).
     """
     if last <= first:
         return
     width = min(BLOCK, last - first)
     X, C, O, Yb, Pb, T, st = _workspace(
-        n, p, states.shape[1], cfgs.shape[1], outs.shape[1], n_scratch, width
+        n, p, states.shape[1], cfgs.shape[1], off[21], n_scratch, width
     )
-    ls, lc, lo = states.shape[1], cfgs.shape[1], outs.shape[1]
+    ls, lc, lo = states.shape[1], cfgs.shape[1], cols.shape[0]
     for start in range(first, last, width):
         lanes = min(width, last - start)
         for b in range(lanes):
@@ -1082,7 +1084,7 @@ def _step_run_range(  # pragma: no cover - compiled
                 row = run_starts[order[start + b]] + step
                 status[row] = st[b]
                 for k in range(lo):
-                    outs[row, k] = O[k, b]
+                    outs[row, k] = O[cols[k], b]
         for b in range(lanes):
             s = run_slots[order[start + b]]
             for k in range(ls):
@@ -1093,26 +1095,27 @@ def _step_run_range(  # pragma: no cover - compiled
 def step_bank_runs(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
     run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
-    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int,
+    Psi: np.ndarray, outs: np.ndarray, cols: np.ndarray, status: np.ndarray, n_scratch: int,
 ) -> None:
     """Step every run (`_step_run_range`; `order`: the runs, longest first): row r uses Y[r],
-    Psi[r] and writes outs[r], status[r]."""
+    Psi[r] and writes outs[r] (output columns `cols`), status[r]."""
     _step_run_range(n, p, off, states, cfgs, run_slots, run_starts, order, Y, Psi, outs,
-                    status, n_scratch, 0, order.shape[0])
+                    cols, status, n_scratch, 0, order.shape[0])
 
 
 @_jit_parallel
 def step_bank_runs_parts(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray,
     run_slots: np.ndarray, run_starts: np.ndarray, order: np.ndarray, Y: np.ndarray,
-    Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, n_scratch: int, parts: np.ndarray,
+    Psi: np.ndarray, outs: np.ndarray, cols: np.ndarray, status: np.ndarray, n_scratch: int,
+    parts: np.ndarray,
 ) -> None:
     """`step_bank_runs` with the runs split into parts run concurrently (`_parallel.py`):
     ``order[parts[q]:parts[q+1]]`` are part q's runs (each part sorted longest first); no
     plant has runs in two parts."""
     for q in nb.prange(parts.shape[0] - 1):
         _step_run_range(n, p, off, states, cfgs, run_slots, run_starts, order, Y, Psi, outs,
-                        status, n_scratch, parts[q], parts[q + 1])
+                        cols, status, n_scratch, parts[q], parts[q + 1])
 
 
 @_jit

@@ -11,12 +11,13 @@ the offsets as integers) and by the Python side (which turns output rows into na
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
 
-__all__ = ["Layout", "layout"]
+__all__ = ["STREAM_FIELDS", "Layout", "layout"]
 
 # Config row, fixed part: scalars first, then the two (n, n) noise covariances.
 CFG_LAMBDA_X = 0
@@ -28,6 +29,12 @@ CFG_SCALARS = 5
 
 VARIANT_PAPER = 0
 VARIANT_MATLAB = 1
+
+
+# The outputs a streaming caller reads from each row (the Fleet: what a ParamUpdate carries,
+# and what the drift detector needs), of the 13 the kernel computes. At (2, 6) they are 33 of
+# the 94 floats of an output row: the covariances and Kθ of every row are not written out.
+STREAM_FIELDS = ("x_hat", "theta_hat", "theta_std", "innovation", "nis", "Gamma", "K_x")
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,15 +90,35 @@ class Layout:
             ("forgetting", self.o_forgetting, ()),
         )
 
+    def stream_fields(self) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
+        """(name, offset, shape) of the `STREAM_FIELDS` in a stream output row, which holds
+        just those blocks, one after the other."""
+        blocks, at = [], 0
+        named = {name: shape for name, _, shape in self.output_fields()}
+        for name in STREAM_FIELDS:
+            blocks.append((name, at, named[name]))
+            at += math.prod(named[name])
+        return tuple(blocks)
+
+    def stream_columns(self) -> np.ndarray:
+        """int64: for each column of a stream output row, its column in the full output row
+        (what the kernel copies out of its full outputs)."""
+        starts = {name: start for name, start, _ in self.output_fields()}
+        return np.concatenate([
+            np.arange(starts[name], starts[name] + math.prod(shape), dtype=np.int64)
+            for name, _, shape in self.stream_fields()
+        ])
+
     def offsets(self) -> np.ndarray:
-        """All offsets as one int64 array, in the order the kernels unpack them."""
+        """All offsets as one int64 array, in the order the kernels unpack them, and the size
+        of a full output row last."""
         return np.array(
             [
                 self.s_x_prior, self.s_theta, self.s_P_x, self.s_P_theta, self.s_Gamma,
                 self.s_credit, self.c_R_x, self.c_R_theta,
                 self.o_x_hat, self.o_x_pred, self.o_theta_hat, self.o_theta_pred, self.o_P_x,
                 self.o_P_theta, self.o_Gamma, self.o_K_x, self.o_K_theta, self.o_innovation,
-                self.o_theta_std, self.o_nis, self.o_forgetting,
+                self.o_theta_std, self.o_nis, self.o_forgetting, self.output_size,
             ],
             dtype=np.int64,
         )
