@@ -1640,8 +1640,13 @@ class Fleet:
                 return
             rows = ok_rows[due]
         else:
-            by_plant = np.argsort(row_slots, kind="stable")  # each plant's rows in seq order
-            sorted_slots = row_slots[by_plant]
+            # Each plant's rows in seq order, plants in slot order: as `_apply` sorts them,
+            # unless released reorder-buffer rows follow (rows of other plants, at the end).
+            by_plant: np.ndarray | None = None
+            sorted_slots = row_slots
+            if bool((row_slots[1:] < row_slots[:-1]).any()):
+                by_plant = np.argsort(row_slots, kind="stable")
+                sorted_slots = row_slots[by_plant]
             first = np.ones(sorted_slots.shape[0], dtype=bool)
             first[1:] = sorted_slots[1:] != sorted_slots[:-1]
             position = np.arange(sorted_slots.shape[0])
@@ -1650,7 +1655,7 @@ class Fleet:
             due = count % group.every[sorted_slots] == 0
             if not due.any():
                 return
-            rows = ok_rows[by_plant[due]]
+            rows = ok_rows[due] if by_plant is None else ok_rows[by_plant[due]]
         limited = group.min_interval[slots[rows]] > 0.0
         if limited.any():
             keep = ~limited

@@ -315,6 +315,16 @@ def _prior_gamma(Kx: np.ndarray, Gout: np.ndarray, Psi: np.ndarray, G: np.ndarra
 
 
 @_jit
+def _finite(A: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Every element of the 2-D `A` is finite."""
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            if not math.isfinite(A[i, j]):
+                return False
+    return True
+
+
+@_jit
 def _update_rows(  # pragma: no cover - compiled
     n: int, p: int, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray, ok: np.ndarray,
     innov: np.ndarray, Gout: np.ndarray, Kx: np.ndarray, Psi: np.ndarray, theta: np.ndarray,
@@ -341,7 +351,7 @@ def _update_rows(  # pragma: no cover - compiled
         s = slots[r]
         X = states[s]
         c = cfgs[s]
-        if c[_C_ENABLED] == 0.0 or not ok[r]:
+        if c[_C_ENABLED] == 0.0 or not ok[r] or not _finite(Psi[r]):
             continue
         if X[_S_HOLD] > 0.0:
             X[_S_HOLD] -= 1.0
@@ -697,8 +707,10 @@ class DriftBank:
         events = np.zeros(m, dtype=np.int64)
         stats = np.zeros(m)
         scores = np.zeros((m, p))
-        # The loop reads row r of each array only when ok[r]: refused rows may hold anything.
-        ok = step.ok & np.isfinite(Psi_arr).all(axis=(1, 2))
+        # The loop reads row r of the step's arrays only when ok[r] (refused rows may hold
+        # anything), and skips a row whose Ψ is not finite (a caller's Ψ need not be the
+        # one the bank stepped: the kernel refuses such rows itself, the reference path not).
+        ok = step.ok
         if parts is None:
             _update_rows(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
                          step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
