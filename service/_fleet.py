@@ -1223,14 +1223,25 @@ class Fleet:
         if slots.size == 0:
             return
         # Each plant's rows in one run, all runs in one bank call; every column is gathered
-        # once, through `source`.
+        # once, through `source`. When each message is a whole run of a plant of its own
+        # (the usual micro-batch of SampleBatches: all rows applied, one message a plant),
+        # the messages concatenated in slot order are that gather, in one copy instead of
+        # two (≈ 40 ns a (2, 6) row with Ψ).
         runs, parts = _runs(slots, one_each)
-        t = np.concatenate(rows.t)[source]
-        Y = np.concatenate(rows.y).reshape(-1, n)[source]
-        U = self._inputs(rows)
-        if U is not None:
-            U = U[source]
-        Psi, psi_known = self._device_psi(rows, total, n, p, source)
+        by_message: list[int] | None = None
+        if (more is None and slots.shape[0] == total
+                and len(rows.seq) == len(rows.counts) == runs.shape[0] - 1):
+            by_message = np.argsort(np.asarray(rows.slots, dtype=np.int64)).tolist()
+
+        def gather(columns: list[np.ndarray]) -> np.ndarray:
+            if by_message is not None:
+                return np.concatenate([columns[i] for i in by_message])
+            return np.concatenate(columns)[source]
+
+        t = gather(rows.t)
+        Y = gather(rows.y).reshape(-1, n)
+        U = self._inputs(rows, gather)
+        Psi, psi_known = self._device_psi(rows, total, n, p, source, gather)
         self._library_psi(group, slots, Y, U, Psi, psi_known)
         self._first_measurements(group, slots, Y)
         # (every array built here, in the checked forms: the bank's checks are skipped)
@@ -1296,13 +1307,14 @@ class Fleet:
         out.alerts.append((plant.plant_id, plant.format, codec.encode(alert, plant.format)))
 
     @staticmethod
-    def _device_psi(rows: _Rows, total: int, n: int, p: int, source: np.ndarray
+    def _device_psi(rows: _Rows, total: int, n: int, p: int, source: np.ndarray,
+                    gather: Callable[[list[np.ndarray]], np.ndarray]
                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Ψ of the rows `source` where the device sent it, and which rows those are (the
-        others are filled from the plant's library)."""
+        """Ψ of the rows `source` (`gather`: the columns' parts → those rows) where the device
+        sent it, and which rows those are (the others are filled from the plant's library)."""
         if all(part is not None for part in rows.psi):
-            Psi_all = np.concatenate(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p)
-            return Psi_all[source], np.ones(source.shape[0], dtype=bool)
+            Psi = gather(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p)
+            return Psi, np.ones(source.shape[0], dtype=bool)
         if all(part is None for part in rows.psi):
             return np.empty((source.shape[0], n, p)), np.zeros(source.shape[0], dtype=bool)
         Psi_all = np.empty((total, n, p))
@@ -1316,15 +1328,17 @@ class Fleet:
             offset += k
         return Psi_all[source], known[source]
 
-    def _inputs(self, rows: _Rows) -> np.ndarray | None:
+    @staticmethod
+    def _inputs(rows: _Rows, gather: Callable[[list[np.ndarray]], np.ndarray]
+                ) -> np.ndarray | None:
+        """u of the rows `gather` picks, zeros where a device sent none; None if none did."""
         if all(part is None for part in rows.u):
             return None
         width = next(part.shape[1] for part in rows.u if part is not None)
-        parts = [
+        return gather([
             part if part is not None else np.zeros((int(seq.shape[0]), width))
             for part, seq in zip(rows.u, rows.seq, strict=True)
-        ]
-        return np.concatenate(parts)
+        ])
 
     # --- reordering -------------------------------------------------------------------------
 

@@ -254,6 +254,46 @@ def test_one_row_per_plant_matches_the_general_bookkeeping(
                                                                   "msgpack")
 
 
+def test_one_batch_per_plant_matches_the_general_gather(monkeypatch: pytest.MonkeyPatch
+                                                        ) -> None:
+    """A micro-batch in which every message is a whole SampleBatch of a plant of its own
+    (arrival order shuffled) has its columns gathered message by message; one more message,
+    an old batch of one of the plants (all duplicates), sends the same rows through the
+    general gather. States, ParamUpdates and counters are the same either way, and equal to
+    the samples ingested one message at a time."""
+    spec = psi_spec(every=4)
+    streams = [device_stream(f"b{i}", seed=400 + i, n_samples=30) for i in range(12)]
+    whole, general, single = (fleet_with(streams, spec) for _ in range(3))
+    for fleet in (whole, general, single):
+        fleet.ingest([s.batch(0, 5) for s in streams], now=1.0)
+    shuffled = [streams[i].batch(5, 5 + 3 + i % 7) for i in (7, 2, 11, 0, 5, 9, 1, 4, 10, 3,
+                                                               8, 6)]
+    gathers: list[bool] = []
+    concatenate = np.concatenate
+
+    def spy(parts: Any, *args: Any, **kw: Any) -> np.ndarray:
+        gathers.append(isinstance(parts, list) and len(parts) == len(shuffled))
+        return concatenate(parts, *args, **kw)
+
+    monkeypatch.setattr(np, "concatenate", spy)
+    fast = whole.ingest(shuffled, now=2.0)
+    assert any(gathers)  # the message-by-message gather ran
+    monkeypatch.setattr(np, "concatenate", concatenate)
+    slow = general.ingest([*shuffled, streams[3].batch(1, 4)], now=2.0)
+    assert slow.duplicates == 3
+    one_by_one = [single.ingest([m], now=2.0) for m in shuffled]
+    for field in ("applied", "gaps", "rejected"):
+        assert getattr(fast, field) == getattr(slow, field) == sum(
+            getattr(r, field) for r in one_by_one), field
+    assert fast.received == slow.received - 3 == sum(r.received for r in one_by_one)
+    assert sorted(fast.out.params) == sorted(slow.out.params) == sorted(
+        item for r in one_by_one for item in r.out.params)
+    assert fast.out.params
+    for s in streams:
+        assert snap(whole.observer(s.plant_id)) == snap(general.observer(s.plant_id)) == snap(
+            single.observer(s.plant_id))
+
+
 def _deliver(form: str, streams: Sequence[Stream]) -> Fleet:
     """The same 24 samples per plant, delivered in one of several forms."""
     fleet = fleet_with(streams, psi_spec())
