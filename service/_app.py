@@ -111,7 +111,7 @@ _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs w
 # steps of _ENCODE_STEP plants, paced to end within _ENCODE_SPREAD of the snapshot interval
 # (a 10⁴-plant checkpoint is 0.5–0.9 s of encoding); _ENCODE_COST_S per plant is the first
 # guess of that cost, then measured.
-_ENCODE_STEP: Final = 4
+_ENCODE_STEP: Final = 32
 _ENCODE_SPREAD: Final = 0.5
 _ENCODE_SHARE_MIN: Final = 0.05
 _ENCODE_SHARE_MAX: Final = 1.0
@@ -366,7 +366,7 @@ class WyndaService:
         writer.join()
         if not self._writes.empty():  # the writer died: save here rather than lose state
             assert self._store is not None
-            self._store.save(final.records())
+            self._store.save(final.packed_records())
         for entity in self._declared[2:]:
             entity.undeclare()
         self._declared = []
@@ -836,7 +836,7 @@ class WyndaService:
                 with self._lock:  # (plants unregistered since `take_dirty` are skipped)
                     piece = self.fleet.checkpoint(
                         plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
-                self._encoded += self._store.encode(piece.records()).rows
+                self._encoded += self._store.encode(piece.packed_records()).rows
                 start = stop
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
             log.exception("encoding a checkpoint failed: the next checkpoint saves every "
@@ -872,7 +872,7 @@ class WyndaService:
                     # at shutdown runs flat out.
                     for start in range(0, len(job), _WRITE_SLICE):
                         began = time.perf_counter()
-                        store.save(job.slice(start, start + _WRITE_SLICE).records())
+                        store.save(job.slice(start, start + _WRITE_SLICE).packed_records())
                         if not self._stopping.is_set():
                             time.sleep(max(0.001, _WRITE_REST * (time.perf_counter() - began)))
                 elif isinstance(job, str):

@@ -48,7 +48,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import ClassVar, Final, NamedTuple, cast
+from typing import Any, ClassVar, Final, NamedTuple, cast
 
 import msgpack
 import numpy as np
@@ -69,7 +69,7 @@ from schemas.messages import (
     PlantSpec,
     TermChange,
 )
-from service._store import PlantRecord
+from service._store import Packed, PlantRecord, pack_columns
 from service.engine import (
     DriftBank,
     DriftConfig,
@@ -479,7 +479,9 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
     slot: int
     alerts: tuple[DriftAlert, ...]
 
-    def record(self) -> PlantRecord:
+    def record(self, observer: Packed | None = None, drift: Packed | None = None
+               ) -> PlantRecord:
+        """The plant's PlantRecord; `observer`, `drift`: its snapshots already packed."""
         c, slot = self.copy, self.slot
         last_seq = int(c.last_seq[slot])
         counters = {
@@ -489,11 +491,16 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
             "rejected": self.rejected,
             "awaiting_x0": int(c.awaiting_x0[slot]),
         }
-        drift = {"detector": c.drift.snapshot(slot),
-                 "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
+        if drift is None:
+            drift_data: dict[str, Any] | Packed = {
+                "detector": c.drift.snapshot(slot),
+                "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
+        else:
+            drift_data = drift
         return PlantRecord(self.plant_id, self.spec, self.epoch,
                            None if last_seq == _NO_SEQ else last_seq, counters,
-                           c.bank.snapshot(slot), self.format, drift)
+                           c.bank.snapshot(slot) if observer is None else observer,
+                           self.format, drift_data)
 
 
 @dataclass(frozen=True, slots=True)
@@ -511,6 +518,38 @@ class Checkpoint:
     def records(self) -> list[PlantRecord]:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [entry.record() for entry in self.entries]
+
+    def packed_records(self) -> list[PlantRecord]:
+        """`records`, with each observer and detector already packed (`Packed`): what
+        `Store.encode` makes of them is the same, byte for byte, at a fraction of the cost.
+
+        Plants copied together (one shape, one variant, one detector configuration, no
+        alert kept) are packed together, column by column (`pack_columns`): ≈ 25 µs a
+        plant packed one by one, and the snapshot dictionaries built first cost as much
+        again. A plant with alerts kept is packed on its own, as `records` would."""
+        out: list[PlantRecord | None] = [None] * len(self.entries)
+        by_copy: dict[int, tuple[_GroupCopy, list[int]]] = {}
+        for i, entry in enumerate(self.entries):
+            if entry.alerts:
+                out[i] = entry.record()
+            else:
+                by_copy.setdefault(id(entry.copy), (entry.copy, []))[1].append(i)
+        for copy, members in by_copy.values():
+            slots = np.asarray([self.entries[i].slot for i in members], dtype=np.int64)
+            observers: list[bytes] = [b""] * len(members)
+            drifts: list[bytes] = [b""] * len(members)
+            for where, columns in copy.bank.snapshot_columns(slots):
+                for at, blob in zip(where.tolist(), pack_columns(columns, where.shape[0]),
+                                    strict=True):
+                    observers[at] = blob
+            for where, columns in copy.drift.snapshot_columns(slots):
+                for at, blob in zip(where.tolist(), pack_columns(
+                        {"detector": columns, "alerts": []}, where.shape[0]), strict=True):
+                    drifts[at] = blob
+            for k, i in enumerate(members):
+                entry = self.entries[i]
+                out[i] = entry.record(Packed(observers[k]), Packed(drifts[k]))
+        return [record for record in out if record is not None]
 
 
 def _last_of_each(rows: np.ndarray, row_slots: np.ndarray, one_each: bool) -> np.ndarray:
@@ -931,6 +970,9 @@ class Fleet:
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""
+        if isinstance(record.observer, Packed) or isinstance(record.drift, Packed):
+            raise SnapshotError("observer", "snapshots as mappings (a record read back from "
+                                "the store), not packed ones")
         spec_key = codec.encode(record.spec, "json")
         plant = self._create(record.plant_id, record.spec, spec_key, record.epoch,
                              record.format)

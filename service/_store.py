@@ -37,7 +37,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, Self
+from typing import Any, Final, NamedTuple, Self
 
 import msgpack
 import numpy as np
@@ -50,8 +50,8 @@ from schemas.messages import PlantSpec
 from service._errors import StoreError
 from service.engine import SnapshotError, WyNDAObserver
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "EncodedRow", "PlantRecord",
-           "Store"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "EncodedRow", "Packed",
+           "PlantRecord", "Store", "pack_columns"]
 
 APPLICATION_ID: Final = 0x57594E44  # "WYND"
 SCHEMA_VERSION: Final = 2
@@ -104,8 +104,9 @@ class PlantRecord:
     Validated on construction, so a bad record is refused where it is made rather than when the
     writer thread saves it (InvalidArgumentError naming the field). `counters` is copied into a
     read-only mapping, since the record is a snapshot handed to another thread. `observer`
-    should be a fresh ``WyNDAObserver.snapshot()`` (whose arrays are already copies); it is
-    checked when saved. Equality is identity: field-wise ``==`` would compare numpy arrays.
+    should be a fresh ``WyNDAObserver.snapshot()`` (whose arrays are already copies), or it
+    packed (`Packed`); it is checked when saved. Equality is identity: field-wise ``==``
+    would compare numpy arrays.
     """
 
     plant_id: str
@@ -113,9 +114,9 @@ class PlantRecord:
     epoch: int
     last_seq: int | None
     counters: Mapping[str, int]
-    observer: Mapping[str, Any]
+    observer: Mapping[str, Any] | Packed
     format: Format = "msgpack"  # the encoding the plant registered with (its replies, params)
-    drift: Mapping[str, Any] | None = None  # drift-detector state and recent alerts
+    drift: Mapping[str, Any] | Packed | None = None  # drift-detector state and recent alerts
 
     def __post_init__(self) -> None:
         validate_plant_id(self.plant_id)
@@ -127,11 +128,18 @@ class PlantRecord:
         object.__setattr__(self, "counters", MappingProxyType(_checked_counters(self.counters)))
         if self.format not in _FORMATS:
             raise InvalidArgumentError("format", "'msgpack' or 'json'", _short(self.format))
-        if not isinstance(self.observer, Mapping):
+        if not isinstance(self.observer, Mapping | Packed):
             raise InvalidArgumentError("observer", "a mapping (WyNDAObserver.snapshot())",
                                        type(self.observer).__name__)
-        if self.drift is not None and not isinstance(self.drift, Mapping):
+        if self.drift is not None and not isinstance(self.drift, Mapping | Packed):
             raise InvalidArgumentError("drift", "a mapping or None", type(self.drift).__name__)
+
+
+class Packed(NamedTuple):
+    """A PlantRecord's observer or drift mapping already packed, as `Store.encode` would
+    (`pack_columns`): the checkpoint packs plants of one shape together."""
+
+    blob: bytes
 
 
 def _check_int(value: object, name: str) -> int:
@@ -190,6 +198,62 @@ def _pack_default(obj: object) -> object:
     if isinstance(obj, np.floating):
         return float(obj)
     raise TypeError(f"a {type(obj).__name__}")
+
+
+def pack_columns(template: Mapping[str, Any], count: int) -> list[bytes]:
+    """`count` blobs at once: blob i is exactly what `Store.encode` writes for the mapping in
+    which each numpy array of `template` (at any depth) is replaced by its row i, and every
+    other value is as given: a per-row float64 column (count,) → a float, a bool column →
+    a bool, (count, *shape) float64 → an array of `shape`.
+
+    Why: a checkpoint encodes every plant, and packing each plant's snapshot (17 values, 8
+    of them arrays through `_pack_default`) costs ≈ 25 µs; the blobs of plants of one shape
+    differ only in their values, which sit at the same offsets in every blob. So the
+    template is packed once into constant bytes and value columns, and the values are
+    written into a (count, length) byte matrix, column by column.
+    """
+    packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
+    segments: list[bytes | np.ndarray] = []
+    _template_segments(packer, template, count, segments)
+    width = sum(len(seg) if isinstance(seg, bytes) else seg.shape[1] for seg in segments)
+    matrix = np.empty((count, width), dtype=np.uint8)
+    at = 0
+    for seg in segments:
+        size = len(seg) if isinstance(seg, bytes) else seg.shape[1]
+        matrix[:, at : at + size] = np.frombuffer(seg, np.uint8) if isinstance(
+            seg, bytes) else seg
+        at += size
+    data = matrix.tobytes()
+    return [data[i * width : (i + 1) * width] for i in range(count)]
+
+
+def _template_segments(packer: msgpack.Packer, value: object, count: int,
+                       out: list[bytes | np.ndarray]) -> None:
+    """Append `value`'s packed form to `out`: constant bytes, or (count, k) uint8 columns."""
+    if isinstance(value, np.ndarray):
+        if value.shape[:1] != (count,):
+            raise InvalidArgumentError("template", f"columns of {count} rows", str(value.shape))
+        if value.dtype == np.bool_ and value.ndim == 1:
+            out.append(np.where(value, 0xC3, 0xC2).astype(np.uint8)[:, None])
+        elif value.ndim == 1:  # msgpack float 64: 0xcb, then big-endian
+            out.append(b"\xcb")
+            out.append(value.astype(">f8").view(np.uint8).reshape(count, 8))
+        else:  # an array ext: its header is the same for every row
+            data = value.astype("<f8").reshape(count, -1)
+            blank = _pack_default(np.zeros(value.shape[1:]))
+            out.append(packer.pack(blank)[: -8 * data.shape[1]])
+            out.append(data.view(np.uint8))
+    elif type(value) is dict:
+        out.append(packer.pack_map_header(len(value)))
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise InvalidArgumentError("template", "str keys", _short(key))
+            out.append(packer.pack(key))
+            _template_segments(packer, item, count, out)
+    else:
+        out.append(packer.pack(value))
+    if len(out) > 1 and isinstance(out[-1], bytes) and isinstance(out[-2], bytes):
+        out[-2:] = [out[-2] + out[-1]]
 
 
 def _unpack_ext(code: int, data: bytes) -> np.ndarray:
@@ -532,10 +596,13 @@ class Store:
                 record.epoch,
                 record.last_seq,
                 json.dumps(dict(record.counters), separators=(",", ":")),
-                _encode_blob(packer, record.observer),
+                record.observer.blob if isinstance(record.observer, Packed)
+                else _encode_blob(packer, record.observer),
                 record.format,
                 saved_at,
-                None if record.drift is None else _encode_blob(packer, record.drift, "drift"),
+                None if record.drift is None else record.drift.blob
+                if isinstance(record.drift, Packed) else _encode_blob(packer, record.drift,
+                                                                      "drift"),
             ))
         return EncodedRecords(rows)
 

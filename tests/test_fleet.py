@@ -21,6 +21,8 @@ from client.systems import get_system
 from schemas.codec import JSON_ENCODING, MSGPACK_ENCODING, Format, decode, encode
 from schemas.errors import InvalidArgumentError
 from schemas.messages import (
+    DriftAlert,
+    DriftSettings,
     ErrorReport,
     ParamUpdate,
     PlantSpec,
@@ -35,7 +37,7 @@ from service._fleet import (
     SpecConflictError,
     UnknownPlantError,
 )
-from service._store import PlantRecord, Store
+from service._store import Packed, PlantRecord, Store
 from service.engine import ObserverState, WyNDAObserver
 
 Msg = tuple[str, bytes, str]
@@ -928,6 +930,36 @@ def snap_record(record: PlantRecord) -> tuple[Any, ...]:
     """A record as the store would write it, bit for bit (without the time it was saved)."""
     row = Store.encode([record]).rows[0]
     return row[:7] + row[8:]
+
+
+def test_packed_records_are_the_records_byte_for_byte() -> None:
+    """`Checkpoint.packed_records` (what the service saves) gives the rows `records` gives,
+    byte for byte: plants of two shapes, of both variants, with and without safeguards,
+    stepped or awaiting x0, a detector configuration of their own, a λθ saved by the
+    detector's action, an alert kept; the whole fleet and a piece of it."""
+    fleet, _, specs = _busy_fleet()
+    extra = {"m": psi_spec(variant="matlab"), "plain": psi_spec(safeguards=False),
+             "quiet": psi_spec(drift=DriftSettings(enabled=False)),
+             "cusum": psi_spec(drift=DriftSettings(detector="cusum", threshold=7.5))}
+    for pid, spec in extra.items():
+        fleet.register(pid, spec)
+        fleet.ingest([device_stream(pid, seed=len(pid), n_samples=6).sample(k)
+                      for k in range(6)], now=0.0)
+    # (set directly: reaching them needs a detected change, which test_drift covers)
+    alert = DriftAlert(alert_id="x", plant_id="a", epoch=0, seq=3, t=0.3, detector="glr",
+                       statistic=9.0, threshold=8.0, theta_before=[0.0] * 6,
+                       theta_now=[1.0] * 6, action="alert")
+    fleet.get("a").alerts = (alert,)
+    held = fleet.get("m")
+    held.group.drift._saved_lambda[held.slot] = 0.995
+    for checkpoint in (fleet.checkpoint(), fleet.checkpoint(plant_ids=["m", "b", "lib"])):
+        reference = [snap_record(r) for r in checkpoint.records()]
+        packed = checkpoint.packed_records()
+        assert [r.plant_id for r in packed] == [r[0] for r in reference]
+        assert [snap_record(r) for r in packed] == reference
+    assert len(reference) == 3
+    assert sum(isinstance(r.observer, Packed) for r in fleet.checkpoint().packed_records()
+               ) == len(specs) + len(extra) - 1  # all but "a", whose alert is kept
 
 
 def test_checkpoint_in_pieces_after_take_dirty() -> None:

@@ -26,8 +26,20 @@ from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
 from service.engine._errors import NumericalError
-from service.engine._layout import CFG_LAMBDA_THETA, CFG_SAFEGUARDS, CFG_TRACE_CAP, Layout, layout
-from service.engine._observer import WyNDAObserver, snapshot_of_rows, status_error
+from service.engine._layout import (
+    CFG_LAMBDA_THETA,
+    CFG_SAFEGUARDS,
+    CFG_TRACE_CAP,
+    CFG_VARIANT,
+    Layout,
+    layout,
+)
+from service.engine._observer import (
+    WyNDAObserver,
+    snapshot_columns,
+    snapshot_of_rows,
+    status_error,
+)
 from service.engine._reference import step_plain
 
 __all__ = ["BankStepResult", "ObserverBank", "StreamStepResult", "run_bounds"]
@@ -219,6 +231,21 @@ class ObserverBank:
         serialises every plant at each checkpoint)."""
         slot = self._check_slot(slot)
         return snapshot_of_rows(self._layout, self._states[slot], self._configs[slot])
+
+    def snapshot_columns(self, slots: np.ndarray) -> list[tuple[np.ndarray, dict[str, Any]]]:
+        """`snapshot` of many slots as columns (`_observer.snapshot_columns`), one set per
+        variant: (positions in `slots`, columns of those slots)."""
+        rows = np.asarray(slots, dtype=np.int64)
+        for i, slot in enumerate(rows.tolist()):
+            self._check_slot(slot, f"slots[{i}]")
+        variants = self._configs[rows, CFG_VARIANT]
+        out = []
+        for variant in np.unique(variants).tolist():
+            where = np.flatnonzero(variants == variant)
+            chosen = rows[where]
+            out.append((where, snapshot_columns(self._layout, self._states[chosen],
+                                                self._configs[chosen])))
+        return out
 
     def set(self, slot: int, observer: WyNDAObserver) -> None:
         """Overwrite the plant in `slot` with a copy of `observer` (same shape)."""

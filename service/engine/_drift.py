@@ -823,6 +823,30 @@ class DriftBank:
             "saved_lambda": self._saved_lambda.get(slot),
         }
 
+    def snapshot_columns(self, slots: np.ndarray) -> list[tuple[np.ndarray, dict[str, Any]]]:
+        """`snapshot` of many slots as columns (each array: the slots' values along its first
+        axis), one set per configuration and kind of saved λθ: (positions in `slots`,
+        columns of those slots)."""
+        rows = [self._slot(slot) for slot in np.asarray(slots).tolist()]
+        sets: dict[tuple[DriftConfig | None, bool], list[int]] = {}
+        for i, slot in enumerate(rows):
+            key = (self._configs[slot], slot in self._saved_lambda)
+            sets.setdefault(key, []).append(i)
+        out = []
+        for (config, saved), members in sets.items():
+            where = np.asarray(members, dtype=np.int64)
+            chosen = np.asarray(rows, dtype=np.int64)[where]
+            state = np.zeros((chosen.shape[0], state_size(self._n, self._p)))
+            state[:, : self._size] = self._states[chosen]
+            out.append((where, {
+                "format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION, "n_states": self._n,
+                "n_params": self._p, "config": None if config is None else config.as_dict(),
+                "state": state,
+                "saved_lambda": np.array([self._saved_lambda[slot] for slot in chosen.tolist()])
+                if saved else None,
+            }))
+        return out
+
     def _full_row(self, slot: int) -> np.ndarray:
         """The slot's state at the snapshot's length (zeros where the row is narrower)."""
         state = np.zeros(state_size(self._n, self._p))

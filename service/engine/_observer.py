@@ -591,6 +591,40 @@ def snapshot_of_rows(lay: Layout, state: np.ndarray, cfg: np.ndarray) -> dict[st
     }
 
 
+def snapshot_columns(lay: Layout, states: np.ndarray, cfgs: np.ndarray) -> dict[str, Any]:
+    """`snapshot_of_rows` of m plants at once, as columns: each numpy array holds the plants'
+    values along its first axis (row i: plant i), every other value is the same for all. The
+    plants must share one variant. For the service's checkpoint (`_store.pack_columns`)."""
+    n, p = lay.n, lay.p
+    m = states.shape[0]
+
+    def block(rows: np.ndarray, start: int, shape: tuple[int, ...]) -> np.ndarray:
+        return rows[:, start : start + math.prod(shape)].reshape((m, *shape))
+
+    variants = cfgs[:, CFG_VARIANT]
+    if m and not (variants == variants[0]).all():
+        raise InvalidArgumentError("cfgs", "plants of one variant", "several variants")
+    return {
+        "format": SNAPSHOT_FORMAT,
+        "version": SNAPSHOT_VERSION,
+        "n_states": n,
+        "n_params": p,
+        "lambda_x": cfgs[:, CFG_LAMBDA_X],
+        "lambda_theta": cfgs[:, CFG_LAMBDA_THETA],
+        "variant": "matlab" if m and variants[0] == VARIANT_MATLAB else "paper",
+        "safeguards": cfgs[:, CFG_SAFEGUARDS] != 0.0,
+        "P_theta_trace_cap": cfgs[:, CFG_TRACE_CAP],
+        "R_x": block(cfgs, lay.c_R_x, (n, n)),
+        "R_theta": block(cfgs, lay.c_R_theta, (n, n)),
+        "x_pred": block(states, lay.s_x_prior, (n,)),
+        "theta_hat": block(states, lay.s_theta, (p,)),
+        "P_x": block(states, lay.s_P_x, (n, n)),
+        "P_theta": block(states, lay.s_P_theta, (p, p)),
+        "Gamma": block(states, lay.s_Gamma, (n, p)),
+        "forgetting_credit": states[:, lay.s_credit],
+    }
+
+
 def status_error(
     status: int, y: np.ndarray, Psi: np.ndarray, y_name: str, psi_name: str
 ) -> InvalidArgumentError | NumericalError:
