@@ -52,6 +52,7 @@ import functools
 import gc
 import json
 import logging
+import math
 import queue
 import re
 import signal
@@ -117,11 +118,9 @@ _ENCODE_SHARE_MIN: Final = 0.05
 _ENCODE_SHARE_MAX: Final = 1.0
 _ENCODE_IDLE_S: Final = 0.001
 _ENCODE_COST_S: Final = 60e-6
-# `_release_freed_memory`: every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak of
-# _TRIM_AFTER_DEPTH messages (each trim: ≤ 9 ms measured, with a full 200,000-message queue)
-_TRIM_EVERY_S: Final = 10.0
-_TRIM_SOON_S: Final = 2.0
-_TRIM_AFTER_DEPTH: Final = 4096
+# `_release_freed_memory` once the worker has had nothing to do for _TRIM_IDLE_S (each trim:
+# ≤ 9 ms measured, with a full 200,000-message queue)
+_TRIM_IDLE_S: Final = 30.0
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _MSGPACK: Final = codec.MSGPACK_ENCODING
 _MSGPACK_ZENOH: Final = zenoh.Encoding(_MSGPACK)
@@ -581,14 +580,10 @@ class WyndaService:
         save_soon_due = 0.0
         log_due = time.monotonic() + s.stats_interval_s
         last_log = (time.monotonic(), 0, 0)
-        peak, trimmed = 0, 0.0
+        trim = _IdleTrim(time.monotonic())
         while True:
             self._pull()
-            # Freed memory back to the system: soon after a burst, and now and then anyway.
-            peak = max(peak, len(self._queue))
-            since = time.monotonic() - trimmed
-            if since >= _TRIM_EVERY_S or (peak >= _TRIM_AFTER_DEPTH and since >= _TRIM_SOON_S):
-                peak, trimmed = 0, time.monotonic()
+            if trim.due(bool(self._queue), time.monotonic()):
                 _release_freed_memory()
             if not self._queue:
                 if self._stopping.is_set():
@@ -1144,6 +1139,23 @@ def _load_malloc_trim() -> Callable[[int], int] | None:
 _MALLOC_TRIM = _load_malloc_trim() if sys.platform.startswith("linux") else None
 
 
+class _IdleTrim:
+    """When to hand freed memory back (`_release_freed_memory`): once per quiet spell, after
+    `_TRIM_IDLE_S` without a queued message."""
+
+    def __init__(self, now: float) -> None:
+        self._busy, self._trimmed = now, -math.inf
+
+    def due(self, queued: bool, now: float) -> bool:
+        if queued:
+            self._busy = now
+            return False
+        if self._trimmed < self._busy and now - self._busy >= _TRIM_IDLE_S:
+            self._trimmed = now
+            return True
+        return False
+
+
 def _release_freed_memory() -> None:
     """Give the heap pages a burst left free back to the system (glibc's malloc_trim).
 
@@ -1151,7 +1163,16 @@ def _release_freed_memory() -> None:
     buffers, a large micro-batch's arrays) is freed once applied, but glibc keeps most of
     the freed memory in the arenas of the threads that allocated it, so RSS ratchets up with
     every new peak (seen in the soak: +10–20 % over a minute at a load the service sustains).
-    Trimming brings it back to what is live; it costs a few ms (see `_TRIM_EVERY_S`)."""
+    Trimming brings it back to what is live; it costs a few ms (see `_TRIM_EVERY_S`).
+
+    Only after `_TRIM_IDLE_S` without a message: the pages given back are the ones the next
+    burst would use again, and on a VM touching a page the system took back can cost
+    ≈ 15 µs (measured here). Trimmed every 10 s, and 2 s after each queue peak (the rule
+    before), a burst of 2·10⁶ samples in SampleBatches of 100 met ≈ 45,000 such faults in the
+    worker (2.8 per 12.5 kB message) at 1.6–1.75 µs of service CPU a sample; untrimmed,
+    none, at 1.1–1.4 µs. Under steady load glibc reuses what it keeps, so RSS levels off at
+    the high-water mark of the queue and the micro-batches (bounded by `queue_max_bytes`
+    and `batch_max_bytes`)."""
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
 

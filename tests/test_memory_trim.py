@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from service._app import _MALLOC_TRIM, _release_freed_memory
+from service._app import _MALLOC_TRIM, _TRIM_IDLE_S, _IdleTrim, _release_freed_memory
 
 
 def _rss_bytes() -> int:
@@ -34,3 +34,21 @@ def test_freed_heap_memory_goes_back_to_the_system() -> None:
     assert sentinel
     assert with_burst - freed < 50e6  # glibc kept the freed blocks: the ratchet
     assert freed - trimmed > 150e6  # and the trim handed them back
+
+
+def test_trimmed_once_per_quiet_spell() -> None:
+    """The worker trims only after `_TRIM_IDLE_S` without a queued message, once per quiet
+    spell: never during a burst (the pages trimmed are the ones the burst uses again)."""
+    trim = _IdleTrim(now=0.0)
+    idle = _TRIM_IDLE_S
+    assert not trim.due(False, idle - 0.1)
+    assert trim.due(False, idle)  # quiet since the start
+    assert not trim.due(False, idle + 1.0)  # once per spell
+    assert not trim.due(False, 10 * idle)
+    busy_until = 10 * idle + 5.0
+    for tick in range(50):  # a burst: messages wait at every check
+        assert not trim.due(True, 10 * idle + tick * 0.1)
+    assert not trim.due(True, busy_until)
+    assert not trim.due(False, busy_until + idle - 0.1)
+    assert trim.due(False, busy_until + idle)
+    assert not trim.due(False, busy_until + 2 * idle)
