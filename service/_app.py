@@ -110,8 +110,8 @@ _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice 
 _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
 # The worker encodes a periodic checkpoint between micro-batches (see `_encode_budget`), in
 # steps of _ENCODE_STEP plants, paced to end within _ENCODE_SPREAD of the snapshot interval
-# (a 10⁴-plant checkpoint is 0.5–0.9 s of encoding); _ENCODE_COST_S per plant is the first
-# guess of that cost, then measured.
+# (a 10⁴-plant checkpoint is ≈ 0.6 s of encoding); _ENCODE_COST_S per plant is the first guess
+# of that cost, then measured.
 _ENCODE_STEP: Final = 32
 _ENCODE_SPREAD: Final = 0.5
 _ENCODE_SHARE_MIN: Final = 0.05
@@ -813,12 +813,12 @@ class WyndaService:
         of RSS at 10⁴ plants for the second it took). Each plant is saved as it was at its
         piece's copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
-        Encoding is Python work under the GIL (50–120 µs a plant). On the writer thread it
-        competed with the worker for the GIL: every time the worker released it (a compiled
-        kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
-        checkpoint slowed the worker several-fold for a second and put its stall in the
-        latency tail. Done here in short steps there is no contention; the writer is left
-        with SQLite itself, which runs without the GIL."""
+        Encoding is Python work under the GIL (≈ 60 µs a plant, packed in steps of 32). On
+        the writer thread it competed with the worker for the GIL: every time the worker
+        released it (a compiled kernel, a Zenoh put) it waited up to a switch interval to
+        get it back, so a checkpoint slowed the worker several-fold for a second and put its
+        stall in the latency tail. Done here in short steps there is no contention; the
+        writer is left with SQLite itself, which runs without the GIL."""
         assert self._store is not None
         if self._saving is None or not self._may_encode():
             return
