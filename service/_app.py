@@ -118,9 +118,12 @@ _ENCODE_SHARE_MIN: Final = 0.05
 _ENCODE_SHARE_MAX: Final = 1.0
 _ENCODE_IDLE_S: Final = 0.001
 _ENCODE_COST_S: Final = 60e-6
-# `_release_freed_memory` once the worker has had nothing to do for _TRIM_IDLE_S (each trim:
-# ≤ 9 ms measured, with a full 200,000-message queue)
-_TRIM_IDLE_S: Final = 30.0
+# `_release_freed_memory` (`_Trim`): every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak
+# of _TRIM_AFTER_DEPTH messages, once the queue is empty (each trim: ≤ 9 ms measured, with a
+# full 200,000-message queue)
+_TRIM_EVERY_S: Final = 10.0
+_TRIM_SOON_S: Final = 2.0
+_TRIM_AFTER_DEPTH: Final = 4096
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _MSGPACK: Final = codec.MSGPACK_ENCODING
 _MSGPACK_ZENOH: Final = zenoh.Encoding(_MSGPACK)
@@ -580,10 +583,10 @@ class WyndaService:
         save_soon_due = 0.0
         log_due = time.monotonic() + s.stats_interval_s
         last_log = (time.monotonic(), 0, 0)
-        trim = _IdleTrim(time.monotonic())
+        trim = _Trim()
         while True:
             self._pull()
-            if trim.due(bool(self._queue), time.monotonic()):
+            if trim.due(len(self._queue), self._dropped, time.monotonic()):
                 _release_freed_memory()
             if not self._queue:
                 if self._stopping.is_set():
@@ -1139,21 +1142,29 @@ def _load_malloc_trim() -> Callable[[int], int] | None:
 _MALLOC_TRIM = _load_malloc_trim() if sys.platform.startswith("linux") else None
 
 
-class _IdleTrim:
-    """When to hand freed memory back (`_release_freed_memory`): once per quiet spell, after
-    `_TRIM_IDLE_S` without a queued message."""
+class _Trim:
+    """When to hand freed memory back (`_release_freed_memory`).
 
-    def __init__(self, now: float) -> None:
-        self._busy, self._trimmed = now, -math.inf
+    Once the queue is empty again: `_TRIM_SOON_S` after the last trim if it has held
+    `_TRIM_AFTER_DEPTH` messages since (a burst is over), else every `_TRIM_EVERY_S`. Never
+    while messages wait, but for an overload: every `_TRIM_EVERY_S` while the queue drops
+    messages (throughput is lost then anyway, and RSS must not ratchet up)."""
 
-    def due(self, queued: bool, now: float) -> bool:
+    def __init__(self) -> None:
+        self._trimmed, self._peak, self._dropped = -math.inf, 0, 0
+
+    def due(self, queued: int, dropped: int, now: float) -> bool:
+        """`queued`: messages waiting; `dropped`: the queue's drop counter so far."""
+        self._peak = max(self._peak, queued)
+        since = now - self._trimmed
         if queued:
-            self._busy = now
-            return False
-        if self._trimmed < self._busy and now - self._busy >= _TRIM_IDLE_S:
-            self._trimmed = now
-            return True
-        return False
+            due = dropped > self._dropped and since >= _TRIM_EVERY_S
+        else:
+            due = since >= _TRIM_EVERY_S or (
+                self._peak >= _TRIM_AFTER_DEPTH and since >= _TRIM_SOON_S)
+        if due:
+            self._trimmed, self._peak, self._dropped = now, 0, dropped
+        return due
 
 
 def _release_freed_memory() -> None:
@@ -1165,14 +1176,12 @@ def _release_freed_memory() -> None:
     every new peak (seen in the soak: +10–20 % over a minute at a load the service sustains).
     Trimming brings it back to what is live; it costs a few ms (see `_TRIM_EVERY_S`).
 
-    Only after `_TRIM_IDLE_S` without a message: the pages given back are the ones the next
-    burst would use again, and on a VM touching a page the system took back can cost
-    ≈ 15 µs (measured here). Trimmed every 10 s, and 2 s after each queue peak (the rule
-    before), a burst of 2·10⁶ samples in SampleBatches of 100 met ≈ 45,000 such faults in the
-    worker (2.8 per 12.5 kB message) at 1.6–1.75 µs of service CPU a sample; untrimmed,
-    none, at 1.1–1.4 µs. Under steady load glibc reuses what it keeps, so RSS levels off at
-    the high-water mark of the queue and the micro-batches (bounded by `queue_max_bytes`
-    and `batch_max_bytes`)."""
+    Not while messages wait, unless the queue overflows (`_Trim`): the pages given back are
+    the ones the rest of a burst would use again, and on a VM touching a page the host took
+    back can cost ≈ 15 µs (measured here). Trimmed every 2 s in the middle of a burst of
+    2·10⁶ samples in SampleBatches of 100 (the rule before it waited for an empty queue),
+    the worker met ≈ 45,000 such faults (2.8 per 12.5 kB message) at 1.6–1.75 µs of service
+    CPU a sample; untrimmed, none, at 1.1–1.4 µs."""
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
 

@@ -8,7 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from service._app import _MALLOC_TRIM, _TRIM_IDLE_S, _IdleTrim, _release_freed_memory
+from service._app import (
+    _MALLOC_TRIM,
+    _TRIM_AFTER_DEPTH,
+    _TRIM_EVERY_S,
+    _TRIM_SOON_S,
+    _release_freed_memory,
+    _Trim,
+)
 
 
 def _rss_bytes() -> int:
@@ -36,19 +43,28 @@ def test_freed_heap_memory_goes_back_to_the_system() -> None:
     assert freed - trimmed > 150e6  # and the trim handed them back
 
 
-def test_trimmed_once_per_quiet_spell() -> None:
-    """The worker trims only after `_TRIM_IDLE_S` without a queued message, once per quiet
-    spell: never during a burst (the pages trimmed are the ones the burst uses again)."""
-    trim = _IdleTrim(now=0.0)
-    idle = _TRIM_IDLE_S
-    assert not trim.due(False, idle - 0.1)
-    assert trim.due(False, idle)  # quiet since the start
-    assert not trim.due(False, idle + 1.0)  # once per spell
-    assert not trim.due(False, 10 * idle)
-    busy_until = 10 * idle + 5.0
-    for tick in range(50):  # a burst: messages wait at every check
-        assert not trim.due(True, 10 * idle + tick * 0.1)
-    assert not trim.due(True, busy_until)
-    assert not trim.due(False, busy_until + idle - 0.1)
-    assert trim.due(False, busy_until + idle)
-    assert not trim.due(False, busy_until + 2 * idle)
+def test_trimmed_once_a_burst_is_over_and_now_and_then_in_an_overload() -> None:
+    """The worker trims `_TRIM_SOON_S` after a queue peak of `_TRIM_AFTER_DEPTH` messages,
+    else every `_TRIM_EVERY_S`, once the queue is empty: never while a burst the queue
+    absorbs is being worked off (the pages trimmed are the ones the burst uses again); and
+    every `_TRIM_EVERY_S` while the queue drops messages."""
+    trim = _Trim()
+    assert trim.due(0, 0, 0.0)  # the first check
+    assert not trim.due(0, 0, _TRIM_EVERY_S - 0.1)
+    assert trim.due(0, 0, _TRIM_EVERY_S)  # now and then
+    start = 2 * _TRIM_EVERY_S
+    for tick in range(400):  # a 40 s burst: messages wait at every check, none dropped
+        assert not trim.due(_TRIM_AFTER_DEPTH + tick, 0, start + tick * 0.1)
+    end = start + 40.0
+    assert trim.due(0, 0, end)  # over: the queue is empty again
+    assert not trim.due(0, 0, end + _TRIM_SOON_S)  # no new peak: back to now and then
+    assert not trim.due(_TRIM_AFTER_DEPTH, 0, end + _TRIM_SOON_S + 0.1)  # a short peak
+    assert trim.due(0, 0, end + _TRIM_SOON_S + 0.2)  # over, soon after the last trim
+    # an overload: the queue is full and drops at every check
+    start = end + 3 * _TRIM_EVERY_S
+    ticks = round(_TRIM_EVERY_S / 0.1)
+    trims = [k for k in range(3 * ticks) if trim.due(200_000, 1 + k, start + k * 0.1)]
+    assert trims == [0, ticks, 2 * ticks]  # every _TRIM_EVERY_S of it
+    later = start + 3 * _TRIM_EVERY_S
+    assert trim.due(200_000, 3 * ticks, later)  # (drops since the last trim)
+    assert not trim.due(200_000, 3 * ticks, later + _TRIM_EVERY_S)  # none since

@@ -1051,8 +1051,9 @@ def _step_run_range(  # pragma: no cover - compiled
     if last <= first:
         return
     width = min(BLOCK, last - first)
+    full_outputs = off[21]  # (`Layout.offsets`: the full output row's size comes last)
     X, C, O, Yb, Pb, T, st = _workspace(
-        n, p, states.shape[1], cfgs.shape[1], off[21], n_scratch, width
+        n, p, states.shape[1], cfgs.shape[1], full_outputs, n_scratch, width
     )
     ls, lc, lo = states.shape[1], cfgs.shape[1], cols.shape[0]
     for start in range(first, last, width):
