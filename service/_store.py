@@ -231,9 +231,11 @@ def _template_segments(packer: msgpack.Packer, value: object, count: int,
                        out: list[bytes | np.ndarray]) -> None:
     """Append `value`'s packed form to `out`: constant bytes, or (count, k) uint8 columns."""
     if isinstance(value, np.ndarray):
-        if value.shape[:1] != (count,):
-            raise InvalidArgumentError("template", f"columns of {count} rows", str(value.shape))
-        if value.dtype == np.bool_ and value.ndim == 1:
+        if value.shape[:1] != (count,) or (value.dtype.kind != "f" and not (
+                value.dtype == np.bool_ and value.ndim == 1)):
+            raise InvalidArgumentError("template", f"float (or 1-D bool) columns of {count} rows",
+                                       f"{value.dtype} of shape {value.shape}")
+        if value.dtype == np.bool_:
             out.append(np.where(value, 0xC3, 0xC2).astype(np.uint8)[:, None])
         elif value.ndim == 1:  # msgpack float 64: 0xcb, then big-endian
             out.append(b"\xcb")

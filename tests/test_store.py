@@ -21,7 +21,7 @@ import pytest
 from schemas.errors import InvalidArgumentError
 from schemas.messages import PlantSpec
 from service._errors import StoreError
-from service._store import APPLICATION_ID, SCHEMA_VERSION, PlantRecord, Store
+from service._store import APPLICATION_ID, SCHEMA_VERSION, PlantRecord, Store, pack_columns
 from service.engine import WyNDAObserver
 
 SPEC = PlantSpec(n_states=2, n_params=6, dt=0.01)
@@ -517,3 +517,33 @@ def test_array_ext_is_the_documented_layout(shape: tuple[int, ...]) -> None:
         assert msgpack.packb(ext) == msgpack.packb(want)
         assert isinstance(ext, msgpack.ExtType)
         np.testing.assert_array_equal(_unpack_ext(ext.code, ext.data), b)
+
+
+def test_pack_columns_packs_each_row_as_the_store_does() -> None:
+    """pack_columns: blob i is byte for byte what Store.encode packs for row i of the
+    template (floats, bools, arrays of several shapes, nested maps, constants); a column of
+    another kind, or of another length, is refused."""
+    rng = np.random.default_rng(7)
+    count = 6
+    template = {"format": "x", "version": 2, "n": 3, "lam": rng.normal(size=count),
+                "on": rng.random(count) > 0.5, "R": rng.normal(size=(count, 2, 2)),
+                "v": rng.normal(size=(count, 6)),
+                "inner": {"s": rng.normal(size=(count, 130)), "none": None, "list": []}}
+    template["lam"][2] = -0.0
+
+    def row(value: Any, i: int) -> Any:
+        if isinstance(value, dict):
+            return {key: row(item, i) for key, item in value.items()}
+        if isinstance(value, np.ndarray):
+            item = value[i]
+            return item if value.ndim > 1 else bool(item) if value.dtype == bool else float(item)
+        return value
+
+    for i, blob in enumerate(pack_columns(template, count)):
+        record = PlantRecord("p", PlantSpec(n_states=1, n_params=1, dt=0.1), 0, None, {},
+                             row(template, i))
+        assert blob == Store.encode([record]).rows[0][5], i
+    with pytest.raises(InvalidArgumentError, match="template"):
+        pack_columns({"k": np.arange(count)}, count)  # ints: packed as ints one by one
+    with pytest.raises(InvalidArgumentError, match="template"):
+        pack_columns({"k": np.zeros(count + 1)}, count)

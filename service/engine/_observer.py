@@ -565,30 +565,9 @@ _SNAPSHOT_KEYS = (
 def snapshot_of_rows(lay: Layout, state: np.ndarray, cfg: np.ndarray) -> dict[str, Any]:
     """`WyNDAObserver.snapshot()` of the plant stored in rows (`state`, `cfg`): shared by the
     observer and by `ObserverBank.snapshot`, which need not build an observer first."""
-    n, p = lay.n, lay.p
-
-    def block(row: np.ndarray, start: int, shape: tuple[int, ...]) -> np.ndarray:
-        return row[start : start + math.prod(shape)].reshape(shape).copy()
-
-    return {
-        "format": SNAPSHOT_FORMAT,
-        "version": SNAPSHOT_VERSION,
-        "n_states": n,
-        "n_params": p,
-        "lambda_x": float(cfg[CFG_LAMBDA_X]),
-        "lambda_theta": float(cfg[CFG_LAMBDA_THETA]),
-        "variant": "matlab" if cfg[CFG_VARIANT] == VARIANT_MATLAB else "paper",
-        "safeguards": bool(cfg[CFG_SAFEGUARDS]),
-        "P_theta_trace_cap": float(cfg[CFG_TRACE_CAP]),
-        "R_x": block(cfg, lay.c_R_x, (n, n)),
-        "R_theta": block(cfg, lay.c_R_theta, (n, n)),
-        "x_pred": block(state, lay.s_x_prior, (n,)),
-        "theta_hat": block(state, lay.s_theta, (p,)),
-        "P_x": block(state, lay.s_P_x, (n, n)),
-        "P_theta": block(state, lay.s_P_theta, (p, p)),
-        "Gamma": block(state, lay.s_Gamma, (n, p)),
-        "forgetting_credit": float(state[lay.s_credit]),
-    }
+    columns = snapshot_columns(lay, state[None, :], cfg[None, :])
+    return {key: (value[0].copy() if value.ndim > 1 else value[0].item())
+            if isinstance(value, np.ndarray) else value for key, value in columns.items()}
 
 
 def snapshot_columns(lay: Layout, states: np.ndarray, cfgs: np.ndarray) -> dict[str, Any]:
