@@ -1260,7 +1260,6 @@ class Fleet:
             slots, source, seq = (np.concatenate([slots, more[0]]),
                                   np.concatenate([source, more[1]]),
                                   np.concatenate([seq, more[2]]))
-            total = sum(int(part.shape[0]) for part in rows.seq)
             one_each = False
         if slots.size == 0:
             return
@@ -1283,7 +1282,7 @@ class Fleet:
         t = gather(rows.t)
         Y = gather(rows.y).reshape(-1, n)
         U = self._inputs(rows, gather)
-        Psi, psi_known = self._device_psi(rows, total, n, p, source, gather)
+        Psi, psi_known = self._device_psi(rows, n, p, source.shape[0], gather)
         self._library_psi(group, slots, Y, U, Psi, psi_known)
         self._first_measurements(group, slots, Y)
         # (every array built here, in the checked forms: the bank's checks are skipped)
@@ -1349,26 +1348,22 @@ class Fleet:
         out.alerts.append((plant.plant_id, plant.format, codec.encode(alert, plant.format)))
 
     @staticmethod
-    def _device_psi(rows: _Rows, total: int, n: int, p: int, source: np.ndarray,
+    def _device_psi(rows: _Rows, n: int, p: int, m: int,
                     gather: Callable[[list[np.ndarray]], np.ndarray]
                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Ψ of the rows `source` (`gather`: the columns' parts → those rows) where the device
-        sent it, and which rows those are (the others are filled from the plant's library)."""
-        if all(part is not None for part in rows.psi):
-            Psi = gather(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p)
-            return Psi, np.ones(source.shape[0], dtype=bool)
+        """Ψ of the m rows `gather` picks from the columns' parts where the device sent it,
+        and which rows those are (the others are filled from the plant's library)."""
         if all(part is None for part in rows.psi):
-            return np.empty((source.shape[0], n, p)), np.zeros(source.shape[0], dtype=bool)
-        Psi_all = np.empty((total, n, p))
-        known = np.zeros(total, dtype=bool)
-        offset = 0
-        for psi_part, seq_part in zip(rows.psi, rows.seq, strict=True):
-            k = int(seq_part.shape[0])
-            if psi_part is not None:
-                Psi_all[offset : offset + k] = psi_part
-                known[offset : offset + k] = True
-            offset += k
-        return Psi_all[source], known[source]
+            return np.empty((m, n, p)), np.zeros(m, dtype=bool)
+        if all(part is not None for part in rows.psi):
+            return (gather(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p),
+                    np.ones(m, dtype=bool))
+        sizes = [int(seq.shape[0]) for seq in rows.seq]
+        Psi = gather([part if part is not None else np.zeros((k, n, p))
+                      for part, k in zip(rows.psi, sizes, strict=True)])
+        known = gather([np.full(k, part is not None)
+                        for part, k in zip(rows.psi, sizes, strict=True)])
+        return Psi.reshape(-1, n, p), known
 
     @staticmethod
     def _inputs(rows: _Rows, gather: Callable[[list[np.ndarray]], np.ndarray]

@@ -83,6 +83,7 @@ from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine._bank import BankStepResult, ObserverBank, StreamStepResult
 from service.engine._errors import SnapshotError
+from service.engine._observer import row_of_columns
 
 __all__ = ["DETECTORS", "DriftBank", "DriftConfig", "DriftEvent"]
 
@@ -814,14 +815,8 @@ class DriftBank:
         """The plant's detector as plain data (numbers, strings, a dict, and the state as one
         float64 array, like an observer snapshot); bit-exact. ``state.tolist()`` makes it
         JSON-safe."""
-        slot = self._slot(slot)
-        config = self._configs[slot]
-        return {
-            "format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION, "n_states": self._n,
-            "n_params": self._p, "config": None if config is None else config.as_dict(),
-            "state": self._full_row(slot),
-            "saved_lambda": self._saved_lambda.get(slot),
-        }
+        ((_, columns),) = self.snapshot_columns(np.array([self._slot(slot)]))
+        return row_of_columns(columns, 0)
 
     def snapshot_columns(self, slots: np.ndarray) -> list[tuple[np.ndarray, dict[str, Any]]]:
         """`snapshot` of many slots as columns (each array: the slots' values along its first
@@ -846,12 +841,6 @@ class DriftBank:
                 if saved else None,
             }))
         return out
-
-    def _full_row(self, slot: int) -> np.ndarray:
-        """The slot's state at the snapshot's length (zeros where the row is narrower)."""
-        state = np.zeros(state_size(self._n, self._p))
-        state[: self._size] = self._states[slot]
-        return state
 
     def restore(self, slot: int, data: Mapping[str, Any]) -> None:
         """Restore `snapshot()` data into `slot`; SnapshotError names what is wrong."""

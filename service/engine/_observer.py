@@ -565,8 +565,13 @@ _SNAPSHOT_KEYS = (
 def snapshot_of_rows(lay: Layout, state: np.ndarray, cfg: np.ndarray) -> dict[str, Any]:
     """`WyNDAObserver.snapshot()` of the plant stored in rows (`state`, `cfg`): shared by the
     observer and by `ObserverBank.snapshot`, which need not build an observer first."""
-    columns = snapshot_columns(lay, state[None, :], cfg[None, :])
-    return {key: (value[0].copy() if value.ndim > 1 else value[0].item())
+    return row_of_columns(snapshot_columns(lay, state[None, :], cfg[None, :]), 0)
+
+
+def row_of_columns(columns: dict[str, Any], row: int) -> dict[str, Any]:
+    """Row `row` of snapshot columns (`snapshot_columns`, `DriftBank.snapshot_columns`) as one
+    plant's snapshot: each array's row (a copy), or its value for a column of scalars."""
+    return {key: (value[row].copy() if value.ndim > 1 else value[row].item())
             if isinstance(value, np.ndarray) else value for key, value in columns.items()}
 
 
