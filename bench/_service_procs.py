@@ -425,11 +425,14 @@ def stagger(svc: ServiceProcess, pub: Child, seq: np.ndarray, timeout: float) ->
     return run.complete and svc.settle(timeout)
 
 
-def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray, rate: float,
-                seconds: float, timeout: float) -> Latency:
-    """One paced latency phase: single Samples at `rate`/s round-robin over plants
-    0 .. len(seq)-1 (at least 1,000 of them) with ``t = time.time()`` at send; the ParamUpdate
-    subscriber `params` measures receipt - update.t. Advances `seq` in place."""
+def paced_phase(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float,
+                applied: Callable[[int], object] | None = None) -> tuple[dict[str, Any],
+                                                                         dict[str, Any]]:
+    """Single Samples at `rate`/s for `seconds` (at least 1,000) round-robin over plants
+    0 .. len(seq)-1 with ``t = time.time()`` at send, and what the ParamUpdate subscriber
+    `params` measured (receipt - update.t): (the publisher's report, the subscriber's).
+    `applied(sent)` waits until the receiver has taken all of them (else a fixed 1 s).
+    Advances `seq` in place."""
     P = seq.shape[0]
     total = max(1_000, int(rate * seconds))
     seconds = total / rate
@@ -438,19 +441,34 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
     pub.send(cmd="paced", lo=0, seq=seq.tolist(), rate=rate, total=total,
              limit_s=2 * seconds + 10)
     pub.wait("prepared", 30.0)
-    before = svc.stats()
     since = time.time()
     pub.send(cmd="go")
     paced = pub.wait("done", 2 * seconds + 40)
     sent = int(paced["n"])
     seq += sent // P
     seq[: sent % P] += 1
-    svc.wait_applied(before.samples_applied + sent, timeout)
-    settled = svc.settle(timeout)
-    time.sleep(0.5)  # the last ParamUpdates in flight
-    after = svc.stats()
+    if applied is None:
+        time.sleep(1.0)
+    else:
+        applied(sent)
+        time.sleep(0.5)  # the last ParamUpdates in flight
     params.send(cmd="report", since=since)
-    summary = params.wait("report", 120.0)
+    return paced, params.wait("report", 120.0)
+
+
+def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray, rate: float,
+                seconds: float, timeout: float) -> Latency:
+    """One paced latency phase through the service (`paced_phase`, at least 1,000 plants)."""
+    before = svc.stats()
+    settled = False
+
+    def applied(sent: int) -> None:
+        nonlocal settled
+        svc.wait_applied(before.samples_applied + sent, timeout)
+        settled = svc.settle(timeout)
+
+    paced, summary = paced_phase(pub, params, seq, rate, seconds, applied)
+    after = svc.stats()
     return Latency(
         asked=rate, sent_rate=float(paced["rate"]),
         seconds=float(paced["last"]) - float(paced["first"]),
@@ -459,6 +477,18 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
         dropped=after.queue_dropped - before.queue_dropped,
         rejected=after.samples_rejected - before.samples_rejected,
         gaps=after.gaps - before.gaps, settled=settled)
+
+
+def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float
+              ) -> Latency:
+    """The same paced phase through the raw relay (`_service_roles.raw_relay`): the floor of
+    the service's latency on this machine at this rate."""
+    paced, summary = paced_phase(pub, params, seq, rate, seconds)
+    return Latency(
+        asked=rate, sent_rate=float(paced["rate"]),
+        seconds=float(paced["last"]) - float(paced["first"]),
+        backlog=int(paced["max_backlog"]), summary=summary, published=int(summary["count"]),
+        dropped=0, rejected=0, gaps=0, settled=True)
 
 
 def describe_latency(label: str, lat: Latency) -> str:

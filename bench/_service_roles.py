@@ -2,6 +2,7 @@
 
     python bench/_service_roles.py raw-sub --listen EP
     python bench/_service_roles.py raw-queryable --listen EP --payload-file FILE
+    python bench/_service_roles.py raw-relay --listen EP
     python bench/_service_roles.py pub --connect EP --plants P [--undeclared]
     python bench/_service_roles.py params-sub --connect EP
     python bench/_service_roles.py getter --service EP --raw EP
@@ -16,6 +17,12 @@ the benchmark. Diagnostics go to stderr, which the orchestrator writes to a log 
   on Linux, so the orchestrator can compare it with the other processes' stamps).
 * ``raw-queryable``: a router whose wildcard queryable on ``…/model/plant/*`` replies a fixed
   payload (a real ModelSnapshot's bytes, fetched from the service by the orchestrator).
+* ``raw-relay``: the latency phase's floor. A router like the service (a wildcard subscriber
+  on the samples into a FIFO channel, a worker thread that drains it, ParamUpdates put with DROP
+  from a client session connected to the router's own listener) that does none of the
+  identification: every `every`-th sample of a plant it decodes and answers with a ParamUpdate
+  carrying that sample's t (fixed θ̂). The same devices and ParamUpdate subscriber then measure
+  what Zenoh and a Python worker thread cost on this machine, at this rate, at that moment.
 * ``pub``: the devices: a client with one declared publisher per plant key (BLOCK congestion
   control), or with ``--undeclared`` plain ``session.put`` calls (BLOCK). It pre-encodes a
   job's payloads, reports ``prepared``, sends on ``go`` and reports ``done`` with the monotonic
@@ -34,6 +41,7 @@ import functools
 import json
 import struct
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -58,7 +66,7 @@ from _service_common import (
 )
 
 from schemas import codec, keys
-from schemas.messages import ParamUpdate
+from schemas.messages import ParamUpdate, PlantSpec
 
 _BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -136,6 +144,56 @@ def raw_queryable(listen: str, payload_file: Path) -> None:
         for _ in _commands():
             pass
         queryable.undeclare()
+
+
+# --- raw relay ------------------------------------------------------------------------------
+
+
+def raw_relay(listen: str, every: int) -> None:
+    """Samples in, a ParamUpdate out for every `every`-th sample of a plant (see the module
+    docstring). The plant first seen k-th starts its count at k % every, as the latency
+    phase's stagger does for the service, so the updates are spread over the phase."""
+    params_head = keys.plant_key("x", "params")[:-1]
+    sample_head = len(keys.plant_key("x", "sample")) - 1
+    theta = np.linspace(0.1, 0.6, 6)
+    std, x_hat, innovation = np.full(6, 1e-3), np.zeros(2), np.zeros(2)
+    count: dict[str, int] = {}
+    stop = False
+
+    def work(inbox: zenoh.handlers.Handler[zenoh.Sample], out: zenoh.Session) -> None:
+        drop = zenoh.CongestionControl.DROP
+        layout = codec.SampleLayout.of(PlantSpec(n_states=2, n_params=6, dt=DT))
+        while not stop:
+            try:
+                first = inbox.recv()
+            except zenoh.ZError:
+                return
+            batch = [first]
+            while (sample := inbox.try_recv()) is not None:  # what else arrived meanwhile
+                batch.append(sample)
+            for sample in batch:
+                plant = str(sample.key_expr)[sample_head:]
+                k = count.get(plant)
+                k = len(count) % every if k is None else k + 1
+                count[plant] = k
+                if k % every == every - 1:
+                    got = codec.decode_sample_fast(sample.payload.to_bytes(), ENCODING, layout)
+                    out.put(params_head + plant, codec.encode_param_update(
+                        plant, 0, got.seq, got.t, theta, std, x_hat, innovation, 0.0),
+                        encoding=ENCODING, congestion_control=drop)
+
+    with zenoh.open(router_config(listen)) as session, \
+            zenoh.open(client_config(listen)) as outbound:
+        subscriber = session.declare_subscriber(
+            keys.plant_wildcard("sample"), zenoh.handlers.FifoChannel(1 << 16))
+        worker = threading.Thread(target=work, args=(subscriber.handler, outbound), daemon=True)
+        worker.start()
+        emit("ready")
+        for _ in _commands():
+            pass
+        stop = True
+        subscriber.undeclare()
+        worker.join(5.0)
 
 
 # --- publisher ------------------------------------------------------------------------------
@@ -329,14 +387,16 @@ def getter(service: str, raw: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("role", choices=("raw-sub", "raw-queryable", "pub", "params-sub",
-                                         "getter"))
+    parser.add_argument("role", choices=("raw-sub", "raw-queryable", "raw-relay", "pub",
+                                         "params-sub", "getter"))
     parser.add_argument("--listen")
     parser.add_argument("--connect")
     parser.add_argument("--service")
     parser.add_argument("--raw")
     parser.add_argument("--plants", type=int, default=10_000)
     parser.add_argument("--payload-file", type=Path)
+    parser.add_argument("--every", type=int, default=10,
+                        help="raw-relay: a ParamUpdate every EVERY samples of a plant")
     parser.add_argument("--undeclared", action="store_true",
                         help="pub: session.put per message instead of declared publishers")
     args = parser.parse_args()
@@ -345,6 +405,8 @@ def main() -> None:
             raw_sub(args.listen)
         elif args.role == "raw-queryable":
             raw_queryable(args.listen, args.payload_file)
+        elif args.role == "raw-relay":
+            raw_relay(args.listen, args.every)
         elif args.role == "pub":
             pub(args.connect, args.plants, args.undeclared)
         elif args.role == "params-sub":

@@ -46,6 +46,13 @@ What is measured, per device mode:
    extra samples, so that the plants' publish schedules are staggered as in a fleet whose
    devices did not all start together (otherwise every plant's 10th sample falls in the same
    round and all ParamUpdates come in one burst).
+4'. Latency floor (declared publishers, after the service has stopped): the same publisher
+   program, pacing and ParamUpdate subscriber through a raw zenoh-python relay (role
+   ``raw-relay``: a router whose wildcard subscriber feeds a FIFO channel, a worker thread that
+   answers every 10th sample of a plant with a ParamUpdate carrying that sample's t, put from
+   a client session on the router, as the service does) at the rate of the service's phase.
+   No target: it shows how much of the latency is Zenoh, a Python thread and the machine at
+   that moment, and how much is the service.
 
 Independent of the mode (measured with no device connected):
 
@@ -126,6 +133,7 @@ from _service_procs import (
     log_findings,
     raw_baseline,
     register,
+    relay_run,
     run_reported,
     spread,
     stagger,
@@ -133,6 +141,7 @@ from _service_procs import (
 from _service_procs import fmt_k as _k
 
 from schemas import keys
+from schemas.messages import PlantSpec
 
 TARGETS: Final = {"ratio": 0.5, "batch": 1_000_000.0, "p99_ms": 10.0, "get_ratio": 2.0,
                   "bytes_per_plant": 3000.0}
@@ -148,6 +157,7 @@ class Mode:
     singles: list[Ingest] = field(default_factory=list)
     batches: list[Ingest] = field(default_factory=list)
     latency: Latency | None = None
+    relay: Latency | None = None  # the raw relay's phase at the same rate (its floor)
     declare_s: float = 0.0
 
     @property
@@ -192,13 +202,20 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                + ("" if all(b.complete for b in mode.batches) else " INCOMPLETE"),
                f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"],
                value=mode.batch_rate, limit=TARGETS["batch"], sense="min")
-    lat = mode.latency
+    lat, relay = mode.latency, mode.relay
     if lat is not None and "p99" in lat.summary:
         s = lat.summary
-        report.row(f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s",
-                   f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, max {s['max']:.1f} ms",
-                   f"p99 <= {TARGETS['p99_ms']:g} ms", s["p99"] <= TARGETS["p99_ms"],
+        figure = f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s"
+        measured = f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, max {s['max']:.1f} ms"
+        floor = {} if relay is None or "p99" not in relay.summary else {
+            "raw Zenoh relay": f"p50 {relay.summary['p50']:.2f} ms, p99 "
+                               f"{relay.summary['p99']:.2f} ms, max {relay.summary['max']:.1f} ms"}
+        report.row(figure, measured, f"p99 <= {TARGETS['p99_ms']:g} ms",
+                   s["p99"] <= TARGETS["p99_ms"], figure=figure, wynda=measured, peers=floor,
                    value=s["p99"] * 1e-3, limit=TARGETS["p99_ms"] * 1e-3)
+        if floor:
+            report.row("  raw Zenoh relay, same devices and rate (the floor)",
+                       floor["raw Zenoh relay"], json=False)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
 
@@ -294,6 +311,29 @@ class Bench:
                                          0.5 * mode.single_rate, self.args.latency_s,
                                          self.args.run_timeout)
         print(describe_latency(mode.name, lat), flush=True)
+
+    def relay(self, mode: Mode, undeclared: bool) -> None:
+        """The latency phase's floor: the same devices and ParamUpdate subscriber through
+        the raw relay (`_service_roles.raw_relay`), at the rate of the mode's service phase."""
+        if mode.latency is None:
+            return
+        every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
+        ep = endpoint()
+        relay = self.child("raw-relay", "raw-relay", "--listen", ep, "--every", str(every))
+        relay.wait("ready", 60.0)
+        pub, _ = self.pub("relay-pub", ep, undeclared)
+        params = self.child("relay-params", "params-sub", "--connect", ep)
+        params.wait("ready", 60.0)
+        mode.relay = lat = relay_run(pub, params, self.next_seq.copy(), mode.latency.asked,
+                                     self.args.latency_s)
+        for child in (params, pub, relay):
+            child.stop()
+        s = lat.summary
+        figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
+                   f"max {s['max']:.1f} ms; ") if "p99" in s else ""
+        print(f"latency, raw Zenoh relay ({mode.name}): {figures}paced "
+              f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates",
+              flush=True)
 
     def model_gets(self, svc: ServiceProcess) -> tuple[float, float, dict[str, Any]]:
         assert svc.session is not None
@@ -426,6 +466,9 @@ class Bench:
         final = svc.stats()
         svc.stop()
         findings = log_findings(svc.log_path)
+
+        # 4'. the latency's floor, with the service stopped
+        self.relay(declared, undeclared=False)
 
         # --- table ---------------------------------------------------------------------------
         mode_rows(report, declared, spec=True)

@@ -126,7 +126,8 @@ def check_covariance(value: Any, name: str, size: int, *, definite: bool) -> np.
         raise InvalidArgumentError(
             name, "a symmetric matrix", f"max |A - Aᵀ| = {asymmetry:.3g} (max |A| = {scale:.3g})"
         )
-    symmetric = 0.5 * matrix + 0.5 * matrix.T  # (A + Aᵀ)/2 would overflow near the float max
+    # (A + Aᵀ)/2 would overflow near the float max
+    symmetric: np.ndarray = 0.5 * matrix + 0.5 * matrix.T
     eigenvalues = np.linalg.eigvalsh(symmetric)
     smallest = float(eigenvalues[0])
     if definite and not smallest > 0.0:

@@ -1041,8 +1041,9 @@ def _walk(node: dict[str, Any] | list[Any], path: str, depth: int, is_json: bool
         return
     for index, item in enumerate(node):
         kind = type(item)
-        if kind is dict or kind is list:
-            _walk(item, _join(path, index), depth + 1, is_json)
+        if kind is dict or kind is list:  # (mypy does not narrow `item` by `kind`)
+            _walk(cast("dict[str, Any] | list[Any]", item), _join(path, index), depth + 1,
+                  is_json)
         elif kind is str:
             if is_json and not item.isascii():
                 _check_text(item, _join(path, index))

@@ -110,14 +110,16 @@ _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice 
 _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
 # The worker encodes a periodic checkpoint between micro-batches (see `_encode_budget`), in
 # steps of _ENCODE_STEP plants, paced to end within _ENCODE_SPREAD of the snapshot interval
-# (a 10⁴-plant checkpoint is ≈ 0.6 s of encoding); _ENCODE_COST_S per plant is the first guess
-# of that cost, then measured.
+# (a 10⁴-plant checkpoint is ≈ 0.25 s of encoding); _ENCODE_COST_S per plant is the first
+# guess of that cost, then measured. A step runs only while the worker's encoding credit (what
+# the loops' budgets added, less what steps spent, at most _ENCODE_CREDIT_MAX) is positive.
 _ENCODE_STEP: Final = 32
 _ENCODE_SPREAD: Final = 0.5
 _ENCODE_SHARE_MIN: Final = 0.05
-_ENCODE_SHARE_MAX: Final = 1.0
+_ENCODE_SHARE_MAX: Final = 0.5
 _ENCODE_IDLE_S: Final = 0.001
-_ENCODE_COST_S: Final = 60e-6
+_ENCODE_CREDIT_MAX: Final = 0.001
+_ENCODE_COST_S: Final = 25e-6
 # `_release_freed_memory` (`_Trim`): every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak
 # of _TRIM_AFTER_DEPTH messages, once the queue is empty (each trim: ≤ 9 ms measured, with a
 # full 200,000-message queue)
@@ -251,6 +253,7 @@ class WyndaService:
         self._saving: tuple[list[str], int] | None = None
         self._saving_until = 0.0  # when the checkpoint being encoded should be done
         self._encode_cost = _ENCODE_COST_S  # encoding seconds per plant, measured
+        self._encode_credit = 0.0  # encoding seconds the worker may still spend (`_encode_some`)
         self._encoded: list[EncodedRow] = []
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
@@ -368,7 +371,7 @@ class WyndaService:
         writer.join()
         if not self._writes.empty():  # the writer died: save here rather than lose state
             assert self._store is not None
-            self._store.save(final.packed_records())
+            self._store.save_encoded(final.encoded())
         for entity in self._declared[2:]:
             entity.undeclare()
         self._declared = []
@@ -577,7 +580,7 @@ class WyndaService:
         s = self.settings
         wait = s.batch_wait_ms / 1000.0
         linger = s.batch_linger_ms / 1000.0
-        next_start = 0.0
+        next_start = began = 0.0
         window = s.reorder_window_ms / 1000.0
         checkpoint_due = time.monotonic() + s.snapshot_interval_s
         save_soon_due = 0.0
@@ -611,7 +614,8 @@ class WyndaService:
                 # once.
                 time.sleep(rest)
                 self._pull()
-            began = time.perf_counter()
+            loop_start = time.perf_counter()
+            began, period = loop_start, loop_start - began
             next_start = began + linger
             messages = self._drain(s.batch_max, s.batch_max_bytes)
             if self._misses or self._unattributed:
@@ -645,8 +649,7 @@ class WyndaService:
                     self._saving = (due, 0)
                     self._saving_until = now + _ENCODE_SPREAD * s.snapshot_interval_s
             if self._saving is not None:
-                self._encode_some(self._encode_budget(time.perf_counter() - began, now,
-                                                      busy=bool(messages)))
+                self._encode_some(self._encode_budget(period, now, busy=bool(messages)))
             if now >= log_due:
                 log_due = now + s.stats_interval_s
                 t0, received0, applied0 = last_log
@@ -787,65 +790,79 @@ class WyndaService:
         """A periodic checkpoint is being saved and the writer is not behind with it."""
         return self._saving is not None and self._writes.qsize() < _WRITES_AHEAD
 
-    def _encode_budget(self, batch_s: float, now: float, *, busy: bool) -> float:
-        """How long this loop of the worker encodes the checkpoint: after a micro-batch that
-        took `batch_s`, the share of it that the rest of the checkpoint needs to be done by
-        `_saving_until` at the measured cost per plant (between `_ENCODE_SHARE_MIN` and
+    def _encode_budget(self, period_s: float, now: float, *, busy: bool) -> float:
+        """How long this loop of the worker may encode the checkpoint: the share of its period
+        `period_s` (since the previous loop began) that the rest of the checkpoint needs to be
+        done by `_saving_until` at the measured cost per plant (between `_ENCODE_SHARE_MIN` and
         `_ENCODE_SHARE_MAX`); after a loop without samples, `_ENCODE_IDLE_S`.
 
         Why paced: a fixed quarter of each micro-batch, at least 1 ms, finished a 10⁴-plant
         checkpoint in about 1.5 s at 70k single samples/s, and for that time saturated a worker
         ≈ 85 % busy already: the ParamUpdate latency p99 of 8 s phases was 24–149 ms (12–13 ms
-        in phases without a checkpoint); paced, 6–19 ms (docs/ARCHITECTURE.md)."""
+        in phases without a checkpoint); paced, 6–19 ms (docs/ARCHITECTURE.md). The share is
+        of the loop's whole period, not of its micro-batch's time: at a moderate load most of
+        a period is the linger, and a share of the micro-batch alone fell behind its deadline
+        and then crowded the end of the spread."""
         if not busy:
             return _ENCODE_IDLE_S
         assert self._saving is not None
         due, start = self._saving
         rest_s = (len(due) - start) * self._encode_cost
-        share = rest_s / max(self._saving_until - now, batch_s, 1e-3)
-        return min(max(share, _ENCODE_SHARE_MIN), _ENCODE_SHARE_MAX) * batch_s
+        share = rest_s / max(self._saving_until - now, 1e-3)
+        return min(max(share, _ENCODE_SHARE_MIN), _ENCODE_SHARE_MAX) * period_s
 
     def _encode_some(self, budget_s: float) -> None:
-        """Worker: copy and encode the next plants of the periodic checkpoint for about
-        `budget_s`, and hand the writer a transaction's worth (`_WRITE_SLICE` plants) at a
-        time.
+        """Worker: add `budget_s` to the encoding credit, and while it is positive copy and
+        encode the next plants of the periodic checkpoint, a step of `_ENCODE_STEP` at a
+        time, each step's time taken off the credit; hand the writer a transaction's worth
+        (`_WRITE_SLICE` plants) at a time.
 
-        A few plants at a time (`_ENCODE_STEP`), each piece copied under the lock just before
-        it is encoded: a checkpoint then never holds more than a few transactions' worth of
-        copies and encoded rows (a copy of every dirty row up front was ≈ 2 kB a plant, 20 MB
-        of RSS at 10⁴ plants for the second it took). Each plant is saved as it was at its
-        piece's copy; one changed after that is flagged again (`Fleet.take_dirty`).
+        Why a credit: a step (≈ 0.8 ms in the service) is longer than most loops' budget
+        (≈ 0.1 ms at 42k samples/s), and a step in every loop would run the checkpoint at the
+        pace of the loop, not of its budget: the worker then spent half its time encoding
+        for half a second, the latency tail of every checkpoint. With the credit, a step
+        runs every few loops, as the budget pays for it. It is capped (`_ENCODE_CREDIT_MAX`)
+        so that an idle stretch never pays for a burst of steps.
 
-        Encoding is Python work under the GIL (≈ 60 µs a plant, packed in steps of 32). On
-        the writer thread it competed with the worker for the GIL: every time the worker
-        released it (a compiled kernel, a Zenoh put) it waited up to a switch interval to
-        get it back, so a checkpoint slowed the worker several-fold for a second and put its
-        stall in the latency tail. Done here in short steps there is no contention; the
-        writer is left with SQLite itself, which runs without the GIL."""
+        A few plants at a time, each piece copied under the lock just before it is encoded:
+        a checkpoint then never holds more than a few transactions' worth of copies and
+        encoded rows (a copy of every dirty row up front was ≈ 2 kB a plant, 20 MB of RSS at
+        10⁴ plants for the second it took). Each plant is saved as it was at its piece's
+        copy; one changed after that is flagged again (`Fleet.take_dirty`).
+
+        Encoding is Python work under the GIL (≈ 25 µs a plant in steps of 32, measured in
+        the service; rows made from columns, `Checkpoint.encoded`). On the writer thread it
+        competed with the worker for the GIL: every time the worker released it (a compiled
+        kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
+        checkpoint slowed the worker several-fold for a second and put its stall in the
+        latency tail. Done here in short steps there is no contention; the writer is left
+        with SQLite itself, which runs without the GIL."""
         assert self._store is not None
         if self._saving is None or not self._may_encode():
             return
         due, start = self._saving
         began, first = time.perf_counter(), start
-        deadline = began + budget_s
+        self._encode_credit = credit = min(self._encode_credit + budget_s, _ENCODE_CREDIT_MAX)
         try:
-            while start < len(due) and time.perf_counter() < deadline:
+            while start < len(due) and credit > 0.0:
                 stop = min(start + _ENCODE_STEP, len(due))
                 with self._lock:  # (plants unregistered since `take_dirty` are skipped)
                     piece = self.fleet.checkpoint(
                         plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
-                self._encoded += self._store.encode(piece.packed_records()).rows
+                self._encoded += piece.encoded().rows
                 start = stop
+                credit = self._encode_credit - (time.perf_counter() - began)
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
             log.exception("encoding a checkpoint failed: the next checkpoint saves every "
                           "plant")
             self._full_checkpoint = True
-            self._saving, self._encoded = None, []
+            self._saving, self._encoded, self._encode_credit = None, [], 0.0
             return
         if start > first:  # (a moving mean: the cost per plant changes with the fleet)
             spent = (time.perf_counter() - began) / (start - first)
             self._encode_cost = 0.8 * self._encode_cost + 0.2 * spent
         done = start >= len(due)
+        self._encode_credit = 0.0 if done else credit
         self._saving = None if done else (due, start)
         if (done and self._encoded) or len(self._encoded) >= _WRITE_SLICE:
             self._writes.put(EncodedRecords(self._encoded))
@@ -870,7 +887,7 @@ class WyndaService:
                     # at shutdown runs flat out.
                     for start in range(0, len(job), _WRITE_SLICE):
                         began = time.perf_counter()
-                        store.save(job.slice(start, start + _WRITE_SLICE).packed_records())
+                        store.save_encoded(job.slice(start, start + _WRITE_SLICE).encoded())
                         if not self._stopping.is_set():
                             time.sleep(max(0.001, _WRITE_REST * (time.perf_counter() - began)))
                 elif isinstance(job, str):

@@ -48,7 +48,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, ClassVar, Final, NamedTuple, cast
+from typing import ClassVar, Final, NamedTuple, cast
 
 import msgpack
 import numpy as np
@@ -69,7 +69,7 @@ from schemas.messages import (
     PlantSpec,
     TermChange,
 )
-from service._store import Packed, PlantRecord, pack_columns
+from service._store import EncodedRecords, EncodedRow, PlantRecord, Store, pack_columns
 from service.engine import (
     DriftBank,
     DriftConfig,
@@ -472,6 +472,7 @@ class _GroupCopy:
 class _Entry(NamedTuple):  # a tuple: thousands are made under the service's lock
     plant_id: str
     spec: PlantSpec
+    spec_key: bytes
     epoch: int
     rejected: int
     format: Format
@@ -479,28 +480,29 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
     slot: int
     alerts: tuple[DriftAlert, ...]
 
-    def record(self, observer: Packed | None = None, drift: Packed | None = None
-               ) -> PlantRecord:
-        """The plant's PlantRecord; `observer`, `drift`: its snapshots already packed."""
+    def record(self) -> PlantRecord:
+        """The plant's PlantRecord."""
         c, slot = self.copy, self.slot
         last_seq = int(c.last_seq[slot])
-        counters = {
-            "samples_applied": int(c.applied[slot]),
-            "duplicates": int(c.duplicates[slot]),
-            "gaps": int(c.gaps[slot]),
-            "rejected": self.rejected,
-            "awaiting_x0": int(c.awaiting_x0[slot]),
-        }
-        if drift is None:
-            drift_data: dict[str, Any] | Packed = {
-                "detector": c.drift.snapshot(slot),
-                "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
-        else:
-            drift_data = drift
+        counters = {name: values[0] for name, values in _counter_columns(
+            c, np.array([slot]), [self.rejected]).items()}
+        drift_data = {
+            "detector": c.drift.snapshot(slot),
+            "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
         return PlantRecord(self.plant_id, self.spec, self.epoch,
                            None if last_seq == _NO_SEQ else last_seq, counters,
-                           c.bank.snapshot(slot) if observer is None else observer,
-                           self.format, drift_data)
+                           c.bank.snapshot(slot), self.format, drift_data)
+
+
+def _counter_columns(copy: _GroupCopy, slots: np.ndarray, rejected: list[int]
+                     ) -> dict[str, list[int]]:
+    """The stored counters of the plants in `slots` of `copy`, as columns (one definition of
+    their names and order, for `_Entry.record` and `Checkpoint.encoded`)."""
+    return {"samples_applied": copy.applied[slots].tolist(),
+            "duplicates": copy.duplicates[slots].tolist(),
+            "gaps": copy.gaps[slots].tolist(),
+            "rejected": rejected,
+            "awaiting_x0": copy.awaiting_x0[slots].astype(np.int64).tolist()}
 
 
 @dataclass(frozen=True, slots=True)
@@ -519,25 +521,28 @@ class Checkpoint:
         """The PlantRecords to store (serialises each observer: call outside any lock)."""
         return [entry.record() for entry in self.entries]
 
-    def packed_records(self) -> list[PlantRecord]:
-        """`records`, with each observer and detector already packed (`Packed`): what
-        `Store.encode` makes of them is the same, byte for byte, at a fraction of the cost.
+    def encoded(self) -> EncodedRecords:
+        """What the store writes for these plants: ``Store.encode(self.records())``, row for
+        row and byte for byte (but the time saved), at a fraction of the cost.
 
         Plants copied together (one shape, one variant, one detector configuration, no
-        alert kept) are packed together, column by column (`pack_columns`): ≈ 25 µs a
-        plant packed one by one, and the snapshot dictionaries built first cost as much
-        again. A plant with alerts kept is packed on its own, as `records` would."""
-        out: list[PlantRecord | None] = [None] * len(self.entries)
+        alert kept) are packed together, column by column (`pack_columns`: ≈ 25 µs a plant
+        packed one by one, and the snapshot dictionaries built first cost as much again),
+        and their rows are made from columns (`Store.encode_columns`, without a PlantRecord
+        a plant). A plant with alerts kept goes through its PlantRecord, as `records`."""
+        rows: list[EncodedRow | None] = [None] * len(self.entries)
         by_copy: dict[int, tuple[_GroupCopy, list[int]]] = {}
         for i, entry in enumerate(self.entries):
             if entry.alerts:
-                out[i] = entry.record()
+                rows[i] = Store.encode([entry.record()]).rows[0]
             else:
                 by_copy.setdefault(id(entry.copy), (entry.copy, []))[1].append(i)
+        spec_texts: dict[bytes, str] = {}
         for copy, members in by_copy.values():
-            slots = np.asarray([self.entries[i].slot for i in members], dtype=np.int64)
+            chosen = [self.entries[i] for i in members]
+            slots = np.asarray([entry.slot for entry in chosen], dtype=np.int64)
             observers: list[bytes] = [b""] * len(members)
-            drifts: list[bytes] = [b""] * len(members)
+            drifts: list[bytes | None] = [None] * len(members)
             for where, columns in copy.bank.snapshot_columns(slots):
                 for at, blob in zip(where.tolist(), pack_columns(columns, where.shape[0]),
                                     strict=True):
@@ -546,10 +551,17 @@ class Checkpoint:
                 for at, blob in zip(where.tolist(), pack_columns(
                         {"detector": columns, "alerts": []}, where.shape[0]), strict=True):
                     drifts[at] = blob
-            for k, i in enumerate(members):
-                entry = self.entries[i]
-                out[i] = entry.record(Packed(observers[k]), Packed(drifts[k]))
-        return [record for record in out if record is not None]
+            last_seqs = [None if seq == _NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
+            made = Store.encode_columns(
+                [entry.plant_id for entry in chosen],
+                [spec_texts.get(entry.spec_key) or spec_texts.setdefault(
+                    entry.spec_key, entry.spec_key.decode()) for entry in chosen],
+                [entry.epoch for entry in chosen], last_seqs,
+                _counter_columns(copy, slots, [entry.rejected for entry in chosen]),
+                observers, [entry.format for entry in chosen], drifts)
+            for i, row in zip(members, made.rows, strict=True):
+                rows[i] = row
+        return EncodedRecords([row for row in rows if row is not None])
 
 
 def _last_of_each(rows: np.ndarray, row_slots: np.ndarray, one_each: bool) -> np.ndarray:
@@ -965,14 +977,11 @@ class Fleet:
 
     @staticmethod
     def _entry(plant: Plant, copy: _GroupCopy, slot: int) -> _Entry:
-        return _Entry(plant.plant_id, plant.spec, plant.epoch, plant.rejected, plant.format,
-                      copy, slot, plant.alerts)
+        return _Entry(plant.plant_id, plant.spec, plant.spec_key, plant.epoch, plant.rejected,
+                      plant.format, copy, slot, plant.alerts)
 
     def restore(self, record: PlantRecord) -> Plant:
         """Re-create a plant from its stored record (at startup)."""
-        if isinstance(record.observer, Packed) or isinstance(record.drift, Packed):
-            raise SnapshotError("observer", "snapshots as mappings (a record read back from "
-                                "the store), not packed ones")
         spec_key = codec.encode(record.spec, "json")
         plant = self._create(record.plant_id, record.spec, spec_key, record.epoch,
                              record.format)

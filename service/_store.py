@@ -33,11 +33,11 @@ import sqlite3
 import struct
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, NamedTuple, Self
+from typing import Any, Final, Self
 
 import msgpack
 import numpy as np
@@ -50,8 +50,8 @@ from schemas.messages import PlantSpec
 from service._errors import StoreError
 from service.engine import SnapshotError, WyNDAObserver
 
-__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "EncodedRow", "Packed",
-           "PlantRecord", "Store", "pack_columns"]
+__all__ = ["APPLICATION_ID", "SCHEMA_VERSION", "EncodedRecords", "EncodedRow", "PlantRecord",
+           "Store", "pack_columns"]
 
 APPLICATION_ID: Final = 0x57594E44  # "WYND"
 SCHEMA_VERSION: Final = 2
@@ -104,9 +104,8 @@ class PlantRecord:
     Validated on construction, so a bad record is refused where it is made rather than when the
     writer thread saves it (InvalidArgumentError naming the field). `counters` is copied into a
     read-only mapping, since the record is a snapshot handed to another thread. `observer`
-    should be a fresh ``WyNDAObserver.snapshot()`` (whose arrays are already copies), or it
-    packed (`Packed`); it is checked when saved. Equality is identity: field-wise ``==``
-    would compare numpy arrays.
+    should be a fresh ``WyNDAObserver.snapshot()`` (whose arrays are already copies); it is
+    checked when saved. Equality is identity: field-wise ``==`` would compare numpy arrays.
     """
 
     plant_id: str
@@ -114,9 +113,9 @@ class PlantRecord:
     epoch: int
     last_seq: int | None
     counters: Mapping[str, int]
-    observer: Mapping[str, Any] | Packed
+    observer: Mapping[str, Any]
     format: Format = "msgpack"  # the encoding the plant registered with (its replies, params)
-    drift: Mapping[str, Any] | Packed | None = None  # drift-detector state and recent alerts
+    drift: Mapping[str, Any] | None = None  # drift-detector state and recent alerts
 
     def __post_init__(self) -> None:
         validate_plant_id(self.plant_id)
@@ -128,18 +127,11 @@ class PlantRecord:
         object.__setattr__(self, "counters", MappingProxyType(_checked_counters(self.counters)))
         if self.format not in _FORMATS:
             raise InvalidArgumentError("format", "'msgpack' or 'json'", _short(self.format))
-        if not isinstance(self.observer, Mapping | Packed):
+        if not isinstance(self.observer, Mapping):
             raise InvalidArgumentError("observer", "a mapping (WyNDAObserver.snapshot())",
                                        type(self.observer).__name__)
-        if self.drift is not None and not isinstance(self.drift, Mapping | Packed):
+        if self.drift is not None and not isinstance(self.drift, Mapping):
             raise InvalidArgumentError("drift", "a mapping or None", type(self.drift).__name__)
-
-
-class Packed(NamedTuple):
-    """A PlantRecord's observer or drift mapping already packed, as `Store.encode` would
-    (`pack_columns`): the checkpoint packs plants of one shape together."""
-
-    blob: bytes
 
 
 def _check_int(value: object, name: str) -> int:
@@ -598,15 +590,66 @@ class Store:
                 record.epoch,
                 record.last_seq,
                 json.dumps(dict(record.counters), separators=(",", ":")),
-                record.observer.blob if isinstance(record.observer, Packed)
-                else _encode_blob(packer, record.observer),
+                _encode_blob(packer, record.observer),
                 record.format,
                 saved_at,
-                None if record.drift is None else record.drift.blob
-                if isinstance(record.drift, Packed) else _encode_blob(packer, record.drift,
-                                                                      "drift"),
+                None if record.drift is None else _encode_blob(packer, record.drift, "drift"),
             ))
         return EncodedRecords(rows)
+
+    @staticmethod
+    def encode_columns(plant_ids: Sequence[str], spec_texts: Sequence[str],
+                       epochs: Sequence[int], last_seqs: Sequence[int | None],
+                       counters: Mapping[str, Sequence[int]], observers: Sequence[bytes],
+                       formats: Sequence[Format], drifts: Sequence[bytes | None]
+                       ) -> EncodedRecords:
+        """The rows `encode` makes of the PlantRecords these columns describe (record i from
+        item i of each: ``spec_texts[i]`` its spec as ``codec.encode(spec, "json")`` text,
+        ``counters[name][i]`` its counters, ``observers[i]`` and ``drifts[i]`` its snapshots
+        already packed as `encode` packs them, e.g. by `pack_columns`), byte for byte.
+
+        Why: the service's checkpoint writes every streaming plant every snapshot interval,
+        on the worker's thread between micro-batches, and a PlantRecord a plant (its checks,
+        a read-only mapping, ``json.dumps`` of the counters) cost ≈ 15 µs of the ≈ 30 µs a
+        plant took: the worker's stall in the latency tail. The same checks run here on
+        columns (ids, ints in range, counter names, formats); the blobs are the caller's.
+
+        Raises:
+            InvalidArgumentError: columns of different lengths, or a value `PlantRecord`
+                would refuse (nothing encoded).
+        """
+        count = len(plant_ids)
+        names = list(counters)
+        columns: dict[str, Sequence[Any]] = {
+            "spec_texts": spec_texts, "epochs": epochs, "last_seqs": last_seqs,
+            "observers": observers, "formats": formats, "drifts": drifts,
+            **{f"counters.{name}": counters[name] for name in names}}
+        for name, column in columns.items():
+            if len(column) != count:
+                raise InvalidArgumentError(name, f"{count} items (one per plant id)",
+                                           f"{len(column)}")
+        for plant_id in plant_ids:
+            validate_plant_id(plant_id)
+        for name in names:
+            if not name.isidentifier():
+                raise InvalidArgumentError("counters", "identifiers as keys", _short(name))
+        for name in ("epochs", "last_seqs", *(f"counters.{name}" for name in names)):
+            for value in columns[name]:
+                if not (value is None and name == "last_seqs"):
+                    _check_int(value, name)
+        for fmt in set(formats):
+            if fmt not in _FORMATS:
+                raise InvalidArgumentError("formats", "'msgpack' or 'json'", _short(fmt))
+        # json.dumps(counters, separators=(",", ":")) for ints, without its call per plant
+        template = "{" + ",".join(f"{json.dumps(name)}:%d" for name in names) + "}"
+        counter_texts = ([template % values for values in zip(
+            *(counters[name] for name in names), strict=True)] if names else ["{}"] * count)
+        saved_at = time.time()
+        return EncodedRecords([
+            (plant_id, spec, epoch, last_seq, counter_text, observer, fmt, saved_at, drift)
+            for plant_id, spec, epoch, last_seq, counter_text, observer, fmt, drift in zip(
+                plant_ids, spec_texts, epochs, last_seqs, counter_texts, observers, formats,
+                drifts, strict=True)])
 
     def save_encoded(self, encoded: EncodedRecords) -> int:
         """Write what `encode` made, in one transaction (all or nothing); the number saved.

@@ -9,6 +9,7 @@ bytes). Rules: docs/PROTOCOL.md "Ordering and sequence numbers" and "Errors".
 from __future__ import annotations
 
 import itertools
+import json
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ from service._fleet import (
     SpecConflictError,
     UnknownPlantError,
 )
-from service._store import Packed, PlantRecord, Store
+from service._store import PlantRecord, Store
 from service.engine import ObserverState, WyNDAObserver
 
 Msg = tuple[str, bytes, str]
@@ -932,12 +933,12 @@ def snap_record(record: PlantRecord) -> tuple[Any, ...]:
     return row[:7] + row[8:]
 
 
-def test_packed_records_are_the_records_byte_for_byte() -> None:
-    """`Checkpoint.packed_records` (what the service saves) gives the rows `records` gives,
-    byte for byte: plants of two shapes, of both variants, with and without safeguards,
-    stepped or awaiting x0, a detector configuration of their own, a λθ saved by the
-    detector's action, an alert kept; the whole fleet and a piece of it."""
-    fleet, _, specs = _busy_fleet()
+def test_encoded_checkpoint_is_the_records_byte_for_byte() -> None:
+    """`Checkpoint.encoded` (what the service saves) gives the rows `Store.encode` makes of
+    `records`, byte for byte: plants of two shapes, of both variants, with and without
+    safeguards, stepped or awaiting x0, a detector configuration of their own, a λθ saved by
+    the detector's action, an alert kept; the whole fleet and a piece of it."""
+    fleet, _, _ = _busy_fleet()
     extra = {"m": psi_spec(variant="matlab"), "plain": psi_spec(safeguards=False),
              "quiet": psi_spec(drift=DriftSettings(enabled=False)),
              "cusum": psi_spec(drift=DriftSettings(detector="cusum", threshold=7.5))}
@@ -945,21 +946,23 @@ def test_packed_records_are_the_records_byte_for_byte() -> None:
         fleet.register(pid, spec)
         fleet.ingest([device_stream(pid, seed=len(pid), n_samples=6).sample(k)
                       for k in range(6)], now=0.0)
+    fleet.register("fresh", psi_spec())  # nothing applied: last_seq NULL
     # (set directly: reaching them needs a detected change, which test_drift covers)
     alert = DriftAlert(alert_id="x", plant_id="a", epoch=0, seq=3, t=0.3, detector="glr",
                        statistic=9.0, threshold=8.0, theta_before=[0.0] * 6,
                        theta_now=[1.0] * 6, action="alert")
     fleet.get("a").alerts = (alert,)
+    fleet.get("b").rejected = 3
     held = fleet.get("m")
     held.group.drift._saved_lambda[held.slot] = 0.995
     for checkpoint in (fleet.checkpoint(), fleet.checkpoint(plant_ids=["m", "b", "lib"])):
         reference = [snap_record(r) for r in checkpoint.records()]
-        packed = checkpoint.packed_records()
-        assert [r.plant_id for r in packed] == [r[0] for r in reference]
-        assert [snap_record(r) for r in packed] == reference
+        encoded = [row[:7] + row[8:] for row in checkpoint.encoded().rows]
+        assert encoded == reference
     assert len(reference) == 3
-    assert sum(isinstance(r.observer, Packed) for r in fleet.checkpoint().packed_records()
-               ) == len(specs) + len(extra) - 1  # all but "a", whose alert is kept
+    rows = {row[0]: row for row in fleet.checkpoint().encoded().rows}
+    assert rows["fresh"][3] is None
+    assert json.loads(rows["b"][4])["rejected"] == 3
 
 
 def test_checkpoint_in_pieces_after_take_dirty() -> None:

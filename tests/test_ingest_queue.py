@@ -15,7 +15,9 @@ import pytest
 from pydantic import ValidationError
 
 from schemas import keys, limits
+from schemas.messages import PlantSpec
 from service import ServiceSettings, WyndaService, _app
+from service._store import Store
 
 
 @dataclass
@@ -138,20 +140,59 @@ def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> Non
 
 
 def test_checkpoint_encoding_is_paced_to_its_deadline(tmp_path: Path) -> None:
-    """Between busy micro-batches the worker encodes the share of its time that the rest of
-    the checkpoint needs by its deadline (at the measured cost per plant), within
+    """Between busy micro-batches the worker encodes the share of its loop's period that the
+    rest of the checkpoint needs by its deadline (at the measured cost per plant), within
     [_ENCODE_SHARE_MIN, _ENCODE_SHARE_MAX]; after an idle loop, a fixed _ENCODE_IDLE_S."""
     svc = _service(tmp_path)
     svc._saving = ([f"p{i}" for i in range(10_000)], 2_000)  # 8,000 plants to go
     svc._encode_cost = 1e-4  # 0.8 s of encoding left
     svc._saving_until = 104.0
-    # 4 s left: a fifth of each micro-batch's time
+    # 4 s left: a fifth of each loop's period
     assert svc._encode_budget(0.002, 100.0, busy=True) == pytest.approx(0.2 * 0.002)
     # plenty of time: no less than the minimum share
     svc._saving_until = 1000.0
     assert svc._encode_budget(0.002, 100.0, busy=True) == pytest.approx(
         _app._ENCODE_SHARE_MIN * 0.002)
-    # past the deadline: at most as long as the micro-batch took
+    # past the deadline: at most the maximum share
     assert svc._encode_budget(0.002, 2000.0, busy=True) == pytest.approx(
         _app._ENCODE_SHARE_MAX * 0.002)
     assert svc._encode_budget(0.002, 100.0, busy=False) == _app._ENCODE_IDLE_S
+
+
+def test_checkpoint_steps_run_as_the_credit_pays_for_them(tmp_path: Path) -> None:
+    """A step of the checkpoint runs only while the encoding credit is positive: budgets far
+    below a step's cost add up over loops until one pays for a step (never a step a loop),
+    the credit is capped (an idle stretch pays for no burst), and once every plant is encoded
+    the rows go to the writer and the credit starts from zero."""
+    svc = _service(tmp_path)
+    svc._store = Store.open(tmp_path)
+    try:
+        spec = PlantSpec(n_states=2, n_params=6, dt=0.01)
+        ids = [f"p{i:03d}" for i in range(3 * _app._ENCODE_STEP)]
+        for plant_id in ids:
+            svc.fleet.register(plant_id, spec)
+        svc._saving = (svc.fleet.take_dirty(every=True), 0)
+        svc._encode_some(0.0)  # nothing paid: no step
+        assert svc._saving == (ids, 0)
+        assert svc._encode_credit == 0.0
+        small = _app._ENCODE_CREDIT_MAX / 50
+        svc._encode_some(small)  # in credit: one step, which costs more than was paid
+        assert svc._saving == (ids, _app._ENCODE_STEP)
+        assert svc._encode_credit < 0.0
+        loops = 0
+        while svc._saving == (ids, _app._ENCODE_STEP) and loops < 10_000:
+            svc._encode_some(small)
+            loops += 1
+        assert loops > 1  # the step's debt was paid off over several loops first
+        assert svc._saving == (ids, 2 * _app._ENCODE_STEP)
+        for _ in range(100_000):
+            if svc._saving is None:
+                break
+            svc._encode_some(1.0)  # capped: at most a step or two per call
+            assert svc._encode_credit <= _app._ENCODE_CREDIT_MAX
+        assert svc._saving is None
+        assert svc._encode_credit == 0.0
+        (job,) = [svc._writes.get_nowait() for _ in range(svc._writes.qsize())]
+        assert [row[0] for row in job.rows] == ids
+    finally:
+        svc._store.close()

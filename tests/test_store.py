@@ -547,3 +547,32 @@ def test_pack_columns_packs_each_row_as_the_store_does() -> None:
         pack_columns({"k": np.arange(count)}, count)  # ints: packed as ints one by one
     with pytest.raises(InvalidArgumentError, match="template"):
         pack_columns({"k": np.zeros(count + 1)}, count)
+
+
+def test_encode_columns_makes_the_rows_encode_makes() -> None:
+    """encode_columns: row i is what encode makes of the PlantRecord of item i of each
+    column (but the time saved), with a NULL last_seq and a drift blob or none; columns of
+    another length and values a PlantRecord refuses are refused, naming the column."""
+    records = [make_record("p1", epoch=1, last_seq=7),
+               make_record("p2", last_seq=None, observer=make_observer(seed=3),
+                           drift={"detector": {"s": np.arange(3.0)}, "alerts": []})]
+    reference = Store.encode(records).rows
+    names = list(COUNTERS)
+    columns: dict[str, Any] = {
+        "plant_ids": [r.plant_id for r in records], "spec_texts": [row[1] for row in reference],
+        "epochs": [r.epoch for r in records], "last_seqs": [r.last_seq for r in records],
+        "counters": {name: [r.counters[name] for r in records] for name in names},
+        "observers": [row[5] for row in reference], "formats": ["msgpack", "msgpack"],
+        "drifts": [row[8] for row in reference]}
+    rows = Store.encode_columns(**columns).rows
+    assert [row[:7] + row[8:] for row in rows] == [row[:7] + row[8:] for row in reference]
+    assert Store.encode_columns(**(columns | {"counters": {}})).rows[0][4] == "{}"
+    bad: list[tuple[str, Any, str]] = [
+        ("epochs", [1], "epochs"), ("epochs", [1, -1], "epochs"),
+        ("last_seqs", [True, None], "last_seqs"), ("plant_ids", ["p1", "a b"], "plant"),
+        ("counters", {"gaps": [0, 2**63]}, "counters.gaps"),
+        ("counters", {"not-a-name": [0, 0]}, "counters"), ("formats", ["msgpack", "xml"],
+                                                          "formats")]
+    for name, value, field in bad:
+        with pytest.raises(InvalidArgumentError, match=field):
+            Store.encode_columns(**(columns | {name: value}))
