@@ -15,14 +15,17 @@ the end, also on errors and Ctrl-C, every wait bounded. The devices are ``_soak_
 processes (session.put, BLOCK); ``--devices`` splits each phase's plants over several.
 
 During a phase this process reads the service's ServiceStats every 0.5 s (queue depth, the
-counters) and its VmRSS every 2 s. After the phase it waits (bounded) until the queue is empty
+counters) and its VmRSS every second. After the phase it waits (bounded) until the queue is empty
 and samples_applied stands still. Per phase:
 
 * asked rate (plants x 100 Hz), offered rate (what the device processes managed to send; they
   share the machine's cores with the service), sustained rate: the least-squares slope of
   samples_applied over the polls between the end of the warm-up and the end of the phase.
-* RSS flat: growth between the end of the warm-up (the first RSS reading at or after it) and
-  the end of the phase < 5 %.
+* RSS flat: growth < 5 % between the median of the first third of the RSS readings after the
+  warm-up and the median of the last third (`Run.rss_windows` says why medians: a full queue
+  makes single readings swing by ±15 %); the least-squares trend over them (%/min) and the
+  growth between the two single readings at the warm-up's end and the phase's end are
+  reported too.
 * queue bounded: the largest polled queue_depth <= queue_capacity (queue_size).
 * drops. If the queue never overflowed (queue_dropped = 0), the load was below what the service
   sustains and everything must be applied: dropped, rejected, gaps = 0 and applied = sent. If it
@@ -139,6 +142,26 @@ class Run:
 
     def rss_at_end(self) -> tuple[float, int]:
         return [(t, r) for t, r in self.rss if t <= self.seconds + 1.0][-1]
+
+    def rss_windows(self) -> tuple[float, float, float]:
+        """RSS flat, read robustly: (median of the first third of the readings after the
+        warm-up, median of the last third, least-squares trend over all of them as a
+        fraction of the first median per minute).
+
+        Why not two single readings: with the ingest queue full (an overloaded phase holds
+        ~200,000 messages, ~0.3 GB) a reading lands anywhere between a trim that has just
+        returned freed memory and the queue's refill, and two such readings 45 s apart
+        differed by up to ±15 % while the readings in between rose and fell with no trend.
+        A window's median is what memory holds, not where the last trim left it."""
+        after = [(t, r) for t, r in self.rss if self.warmup <= t <= self.seconds + 1.0]
+        if len(after) < 3:
+            after = self.rss[-3:]
+        third = max(1, len(after) // 3)
+        first = float(np.median([r for _, r in after[:third]]))
+        last = float(np.median([r for _, r in after[-third:]]))
+        t, r = np.array(after, dtype=np.float64).T
+        slope = float(np.polyfit(t, r, 1)[0]) if np.ptp(t) > 0 else 0.0
+        return first, last, slope * 60.0 / first
 
     @property
     def max_depth(self) -> int:
@@ -340,12 +363,16 @@ def phase_rows(report: Report, run: Run, recovery: Run | None) -> None:
                f"{sustained / run.asked:.0%} of asked"
                + (" (kept up: capacity >= offered)" if kept_up else " (overloaded)"),
                value=sustained)
+    first, last, trend = run.rss_windows()
+    growth = (last - first) / first
+    report.row("RSS growth after warm-up (medians: first -> last third)",
+               f"{growth:+.1%} ({_mib(first)} -> {_mib(last)} MiB, max "
+               f"{_mib(max(r for _, r in run.rss))}; trend {trend:+.1%}/min)",
+               f"< {RSS_GROWTH:.0%}", growth < RSS_GROWTH, value=growth, limit=RSS_GROWTH)
     (tw, rw), (te, re) = run.rss_at_warmup(), run.rss_at_end()
-    growth = (re - rw) / rw
-    report.row(f"RSS growth warm-up end ({tw:.0f} s) -> end ({te:.0f} s)",
-               f"{growth:+.1%} ({_mib(rw)} -> {_mib(re)} MiB, max "
-               f"{_mib(max(r for _, r in run.rss))})", f"< {RSS_GROWTH:.0%}",
-               growth < RSS_GROWTH, value=growth, limit=RSS_GROWTH)
+    report.row(f"  single readings, warm-up end ({tw:.0f} s) -> end ({te:.0f} s)",
+               f"{(re - rw) / rw:+.1%} ({_mib(rw)} -> {_mib(re)} MiB)",
+               value=(re - rw) / rw, figure="RSS growth between two single readings")
     cap = run.after.queue_capacity
     report.row("queue depth max (polled)", f"{run.max_depth:,} / {cap:,}", "<= queue_size",
                run.max_depth <= cap, value=run.max_depth, limit=cap)
@@ -438,7 +465,7 @@ def main() -> int:
     else:
         args.warmup = args.seconds / 4 if quick else min(15.0, args.seconds / 4)
         args.warmup = max(args.warmup, min(3.0, args.seconds / 2))
-    args.rss_s = 0.5 if tiny else 2.0  # the tiny phases would see one reading only
+    args.rss_s = 0.5 if tiny else 1.0  # the tiny phases would see one reading only
     args.recovery_s = 1.0 if tiny else 5.0 if quick else 10.0
     args.drain_timeout = 10.0 if tiny else 30.0 if quick else 60.0
     if args.devices < 1 or args.seconds <= 0:
