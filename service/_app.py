@@ -817,8 +817,8 @@ class WyndaService:
         time, each step's time taken off the credit; hand the writer a transaction's worth
         (`_WRITE_SLICE` plants) at a time.
 
-        Why a credit: a step (≈ 0.8 ms in the service) is longer than most loops' budget
-        (≈ 0.1 ms at 42k samples/s), and a step in every loop would run the checkpoint at the
+        Why a credit: a step (≈ 0.7 ms in process) is longer than most loops' budget
+        (≈ 0.06 ms at 42k samples/s), and a step in every loop would run the checkpoint at the
         pace of the loop, not of its budget: the worker then spent half its time encoding
         for half a second, the latency tail of every checkpoint. With the credit, a step
         runs every few loops, as the budget pays for it. It is capped (`_ENCODE_CREDIT_MAX`)
@@ -830,8 +830,8 @@ class WyndaService:
         10⁴ plants for the second it took). Each plant is saved as it was at its piece's
         copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
-        Encoding is Python work under the GIL (≈ 25 µs a plant in steps of 32, measured in
-        the service; rows made from columns, `Checkpoint.encoded`). On the writer thread it
+        Encoding is Python work under the GIL (≈ 21 µs a plant in steps of 32, measured in
+        process; rows made from columns, `Checkpoint.encoded`). On the writer thread it
         competed with the worker for the GIL: every time the worker released it (a compiled
         kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
         checkpoint slowed the worker several-fold for a second and put its stall in the
