@@ -649,7 +649,8 @@ class WyndaService:
                     self._saving = (due, 0)
                     self._saving_until = now + _ENCODE_SPREAD * s.snapshot_interval_s
             if self._saving is not None:
-                self._encode_some(self._encode_budget(period, now, busy=bool(messages)))
+                self._encode_some(self._encode_budget(period, now, busy=bool(messages),
+                                                      behind=bool(self._queue)))
             if now >= log_due:
                 log_due = now + s.stats_interval_s
                 t0, received0, applied0 = last_log
@@ -790,11 +791,20 @@ class WyndaService:
         """A periodic checkpoint is being saved and the writer is not behind with it."""
         return self._saving is not None and self._writes.qsize() < _WRITES_AHEAD
 
-    def _encode_budget(self, period_s: float, now: float, *, busy: bool) -> float:
+    def _encode_budget(self, period_s: float, now: float, *, busy: bool,
+                       behind: bool = False) -> float:
         """How long this loop of the worker may encode the checkpoint: the share of its period
         `period_s` (since the previous loop began) that the rest of the checkpoint needs to be
         done by `_saving_until` at the measured cost per plant (between `_ENCODE_SHARE_MIN` and
-        `_ENCODE_SHARE_MAX`); after a loop without samples, `_ENCODE_IDLE_S`.
+        `_ENCODE_SHARE_MAX`); while the worker is `behind` (messages still queued after this
+        loop's micro-batch), `_ENCODE_SHARE_MIN` only; after a loop without samples,
+        `_ENCODE_IDLE_S`.
+
+        Why yield to a backlog: the deadline is soft (the next checkpoint starts only once
+        this one is done), the samples are not. At full load the checkpoint's share came out
+        of the ingest rate: 10⁴ plants, single samples as fast as the devices send, the
+        checkpoint that followed the first 20 samples of each plant took 14 % of the worker
+        (py-spy) in the middle of the run.
 
         Why paced: a fixed quarter of each micro-batch, at least 1 ms, finished a 10⁴-plant
         checkpoint in about 1.5 s at 70k single samples/s, and for that time saturated a worker
@@ -805,6 +815,8 @@ class WyndaService:
         and then crowded the end of the spread."""
         if not busy:
             return _ENCODE_IDLE_S
+        if behind:
+            return _ENCODE_SHARE_MIN * period_s
         assert self._saving is not None
         due, start = self._saving
         rest_s = (len(due) - start) * self._encode_cost

@@ -142,7 +142,8 @@ def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> Non
 def test_checkpoint_encoding_is_paced_to_its_deadline(tmp_path: Path) -> None:
     """Between busy micro-batches the worker encodes the share of its loop's period that the
     rest of the checkpoint needs by its deadline (at the measured cost per plant), within
-    [_ENCODE_SHARE_MIN, _ENCODE_SHARE_MAX]; after an idle loop, a fixed _ENCODE_IDLE_S."""
+    [_ENCODE_SHARE_MIN, _ENCODE_SHARE_MAX], and only the minimum while messages are still
+    queued; after an idle loop, a fixed _ENCODE_IDLE_S."""
     svc = _service(tmp_path)
     svc._saving = ([f"p{i}" for i in range(10_000)], 2_000)  # 8,000 plants to go
     svc._encode_cost = 1e-4  # 0.8 s of encoding left
@@ -157,6 +158,9 @@ def test_checkpoint_encoding_is_paced_to_its_deadline(tmp_path: Path) -> None:
     assert svc._encode_budget(0.002, 2000.0, busy=True) == pytest.approx(
         _app._ENCODE_SHARE_MAX * 0.002)
     assert svc._encode_budget(0.002, 100.0, busy=False) == _app._ENCODE_IDLE_S
+    # messages still queued after the micro-batch: the minimum share, whatever the deadline
+    assert svc._encode_budget(0.002, 2000.0, busy=True, behind=True) == pytest.approx(
+        _app._ENCODE_SHARE_MIN * 0.002)
 
 
 def test_checkpoint_steps_run_as_the_credit_pays_for_them(tmp_path: Path) -> None:
