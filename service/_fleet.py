@@ -537,7 +537,6 @@ class Checkpoint:
                 rows[i] = Store.encode([entry.record()]).rows[0]
             else:
                 by_copy.setdefault(id(entry.copy), (entry.copy, []))[1].append(i)
-        spec_texts: dict[bytes, str] = {}
         for copy, members in by_copy.values():
             chosen = [self.entries[i] for i in members]
             slots = np.asarray([entry.slot for entry in chosen], dtype=np.int64)
@@ -554,8 +553,7 @@ class Checkpoint:
             last_seqs = [None if seq == _NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
             made = Store.encode_columns(
                 [entry.plant_id for entry in chosen],
-                [spec_texts.get(entry.spec_key) or spec_texts.setdefault(
-                    entry.spec_key, entry.spec_key.decode()) for entry in chosen],
+                [entry.spec_key.decode() for entry in chosen],
                 [entry.epoch for entry in chosen], last_seqs,
                 _counter_columns(copy, slots, [entry.rejected for entry in chosen]),
                 observers, [entry.format for entry in chosen], drifts)
