@@ -2,7 +2,7 @@
 
     python bench/_service_roles.py raw-sub --listen EP
     python bench/_service_roles.py raw-queryable --listen EP --payload-file FILE
-    python bench/_service_roles.py raw-relay --listen EP
+    python bench/_service_roles.py raw-relay --listen EP [--every K]
     python bench/_service_roles.py pub --connect EP --plants P [--undeclared]
     python bench/_service_roles.py params-sub --connect EP
     python bench/_service_roles.py getter --service EP --raw EP
