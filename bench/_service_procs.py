@@ -469,14 +469,11 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
 
     paced, summary = paced_phase(pub, params, seq, rate, seconds, applied)
     after = svc.stats()
-    return Latency(
-        asked=rate, sent_rate=float(paced["rate"]),
-        seconds=float(paced["last"]) - float(paced["first"]),
-        backlog=int(paced["max_backlog"]), summary=summary,
-        published=after.params_published - before.params_published,
-        dropped=after.queue_dropped - before.queue_dropped,
-        rejected=after.samples_rejected - before.samples_rejected,
-        gaps=after.gaps - before.gaps, settled=settled)
+    return _latency(rate, paced, summary,
+                    published=after.params_published - before.params_published,
+                    dropped=after.queue_dropped - before.queue_dropped,
+                    rejected=after.samples_rejected - before.samples_rejected,
+                    gaps=after.gaps - before.gaps, settled=settled)
 
 
 def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float
@@ -484,11 +481,17 @@ def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: 
     """The same paced phase through the raw relay (`_service_roles.raw_relay`): the floor of
     the service's latency on this machine at this rate."""
     paced, summary = paced_phase(pub, params, seq, rate, seconds)
-    return Latency(
-        asked=rate, sent_rate=float(paced["rate"]),
-        seconds=float(paced["last"]) - float(paced["first"]),
-        backlog=int(paced["max_backlog"]), summary=summary, published=int(summary["count"]),
-        dropped=0, rejected=0, gaps=0, settled=True)
+    return _latency(rate, paced, summary, published=int(summary["count"]), dropped=0,
+                    rejected=0, gaps=0, settled=True)
+
+
+def _latency(rate: float, paced: dict[str, Any], summary: dict[str, Any], *, published: int,
+             dropped: int, rejected: int, gaps: int, settled: bool) -> Latency:
+    """A phase's Latency from what `paced_phase` returned and the receiver's counts."""
+    return Latency(asked=rate, sent_rate=float(paced["rate"]),
+                   seconds=float(paced["last"]) - float(paced["first"]),
+                   backlog=int(paced["max_backlog"]), summary=summary, published=published,
+                   dropped=dropped, rejected=rejected, gaps=gaps, settled=settled)
 
 
 def describe_latency(label: str, lat: Latency) -> str:

@@ -144,12 +144,14 @@ def _checked_counters(counters: object) -> dict[str, int]:
     if not isinstance(counters, Mapping):
         raise InvalidArgumentError("counters", "a mapping of str to int",
                                    type(counters).__name__)
-    out: dict[str, int] = {}
-    for key, value in counters.items():
-        if not isinstance(key, str) or not key.isidentifier():
-            raise InvalidArgumentError("counters", "identifiers as keys", _short(key))
-        out[key] = _check_int(value, f"counters.{key}")
-    return out
+    return {_check_counter_name(key): _check_int(value, f"counters.{key}")
+            for key, value in counters.items()}
+
+
+def _check_counter_name(key: object) -> str:
+    if not isinstance(key, str) or not key.isidentifier():
+        raise InvalidArgumentError("counters", "identifiers as keys", _short(key))
+    return key
 
 
 def _short(value: object) -> str:
@@ -631,12 +633,13 @@ class Store:
         for plant_id in plant_ids:
             validate_plant_id(plant_id)
         for name in names:
-            if not name.isidentifier():
-                raise InvalidArgumentError("counters", "identifiers as keys", _short(name))
-        for name in ("epochs", "last_seqs", *(f"counters.{name}" for name in names)):
+            _check_counter_name(name)
+        for name in ("epochs", *(f"counters.{name}" for name in names)):
             for value in columns[name]:
-                if not (value is None and name == "last_seqs"):
-                    _check_int(value, name)
+                _check_int(value, name)
+        for last_seq in last_seqs:
+            if last_seq is not None:
+                _check_int(last_seq, "last_seqs")
         for fmt in set(formats):
             if fmt not in _FORMATS:
                 raise InvalidArgumentError("formats", "'msgpack' or 'json'", _short(fmt))
