@@ -42,7 +42,11 @@ What is measured, per device mode:
 4. Latency: the publisher paces single Samples at half the rate of (2) round-robin over all
    plants, with ``t = time.time()`` at send; a subscriber process on ``…/params/plant/*``
    records time.time() - update.t for every ParamUpdate (default schedule: every 10th sample,
-   at most 20 Hz per plant). p50 / p99 / max. Before the phase, plant i gets i % 10 untimed
+   at most 20 Hz per plant). p50 / p99 / max of each phase; the row is the phase with the
+   median p99 of 3 back-to-back phases (the others' p99 beside it), as the rates are the median
+   of 3 runs: on these shared 2-vCPU machines one phase's p99 is a sample of the machine's
+   moment (identical consecutive phases in one service measured 7.7–27.5 ms) more than of the
+   service. Before the first phase, plant i gets i % 10 untimed
    extra samples, so that the plants' publish schedules are staggered as in a fleet whose
    devices did not all start together (otherwise every plant's 10th sample falls in the same
    round and all ParamUpdates come in one burst).
@@ -50,7 +54,8 @@ What is measured, per device mode:
    program, pacing and ParamUpdate subscriber through a raw zenoh-python relay (role
    ``raw-relay``: a router whose wildcard subscriber feeds a FIFO channel, a worker thread that
    answers every 10th sample of a plant with a ParamUpdate carrying that sample's t, put from
-   a client session on the router, as the service does) at the rate of the service's phase.
+   a client session on the router, as the service does) at the rate of the service's phases,
+   as many phases, the median likewise.
    No target: it shows how much of the latency is Zenoh, a Python thread and the machine at
    that moment, and how much is the service.
 
@@ -74,7 +79,7 @@ information, and the service's log is scanned for warnings and errors.
 
 Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 100,000 single samples, 3 / 1
 runs per device mode; batches: 1,000 plants x 20 / 4 batches x 100 samples, 2 / 1 runs; latency
-phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs. ``--tiny``
+3 / 1 phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs. ``--tiny``
 (100 plants, N = 500, 20 plants x 1 batch, 0.5 s latency phases, 1 run each; ~15 s) only proves
 that every process starts, measures and stops: its figures are far from the targets' scenario
 and its verdicts mean nothing (the exit status still follows them).
@@ -156,8 +161,8 @@ class Mode:
     raw: list[float] = field(default_factory=list)
     singles: list[Ingest] = field(default_factory=list)
     batches: list[Ingest] = field(default_factory=list)
-    latency: Latency | None = None
-    relay: Latency | None = None  # the raw relay's phase at the same rate (its floor)
+    latency: list[Latency] = field(default_factory=list)  # its phases, in order
+    relay: list[Latency] = field(default_factory=list)  # the raw relay's (the floor)
     declare_s: float = 0.0
 
     @property
@@ -202,14 +207,12 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                + ("" if all(b.complete for b in mode.batches) else " INCOMPLETE"),
                f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"],
                value=mode.batch_rate, limit=TARGETS["batch"], sense="min")
-    lat, relay = mode.latency, mode.relay
-    if lat is not None and "p99" in lat.summary:
+    lat, relay = typical(mode.latency), typical(mode.relay)
+    if lat is not None:
         s = lat.summary
         figure = f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s"
-        measured = f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms, max {s['max']:.1f} ms"
-        floor = {} if relay is None or "p99" not in relay.summary else {
-            "raw Zenoh relay": f"p50 {relay.summary['p50']:.2f} ms, p99 "
-                               f"{relay.summary['p99']:.2f} ms, max {relay.summary['max']:.1f} ms"}
+        measured = _latency_figures(lat, mode.latency)
+        floor = {} if relay is None else {"raw Zenoh relay": _latency_figures(relay, mode.relay)}
         report.row(figure, measured, f"p99 <= {TARGETS['p99_ms']:g} ms",
                    s["p99"] <= TARGETS["p99_ms"], figure=figure, wynda=measured, peers=floor,
                    value=s["p99"] * 1e-3, limit=TARGETS["p99_ms"] * 1e-3)
@@ -218,6 +221,21 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                        floor["raw Zenoh relay"], json=False)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
+
+
+def typical(phases: list[Latency]) -> Latency | None:
+    """The phase with the median p99 of those that received ParamUpdates (of an even number,
+    the higher of the two middle ones), or None."""
+    measured = sorted((p for p in phases if "p99" in p.summary), key=lambda p: p.summary["p99"])
+    return measured[len(measured) // 2] if measured else None
+
+
+def _latency_figures(lat: Latency, phases: list[Latency]) -> str:
+    """The table's figure of the typical phase `lat`, with every phase's p99 when several."""
+    s = lat.summary
+    each = [f"{p.summary['p99']:.2f}" for p in phases if "p99" in p.summary]
+    spread_ = f" (phases {', '.join(each)})" if len(each) > 1 else ""
+    return f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms{spread_}, max {s['max']:.1f} ms"
 
 
 # --- the run --------------------------------------------------------------------------------
@@ -307,15 +325,19 @@ class Bench:
     def latency(self, svc: ServiceProcess, pub: Child, params: Child, mode: Mode) -> None:
         if not stagger(svc, pub, self.next_seq, self.args.run_timeout):
             print("  the stagger samples did not settle", flush=True)
-        mode.latency = lat = latency_run(svc, pub, params, self.next_seq,
-                                         0.5 * mode.single_rate, self.args.latency_s,
-                                         self.args.run_timeout)
-        print(describe_latency(mode.name, lat), flush=True)
+        rate = 0.5 * mode.single_rate
+        for phase in range(self.args.latency_phases):
+            lat = latency_run(svc, pub, params, self.next_seq, rate, self.args.latency_s,
+                              self.args.run_timeout)
+            mode.latency.append(lat)
+            several = self.args.latency_phases > 1
+            label = f"{mode.name}, phase {phase + 1}" if several else mode.name
+            print(describe_latency(label, lat), flush=True)
 
     def relay(self, mode: Mode, undeclared: bool) -> None:
         """The latency phase's floor: the same devices and ParamUpdate subscriber through
         the raw relay (`_service_roles.raw_relay`), at the rate of the mode's service phase."""
-        if mode.latency is None:
+        if not mode.latency:
             return
         every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
         ep = endpoint()
@@ -324,16 +346,19 @@ class Bench:
         pub, _ = self.pub("relay-pub", ep, undeclared)
         params = self.child("relay-params", "params-sub", "--connect", ep)
         params.wait("ready", 60.0)
-        mode.relay = lat = relay_run(pub, params, self.next_seq.copy(), mode.latency.asked,
-                                     self.args.latency_s)
+        seq = self.next_seq.copy()
+        for phase in range(len(mode.latency)):
+            lat = relay_run(pub, params, seq, mode.latency[0].asked, self.args.latency_s)
+            mode.relay.append(lat)
+            s = lat.summary
+            figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
+                       f"max {s['max']:.1f} ms; ") if "p99" in s else ""
+            label = mode.name if len(mode.latency) == 1 else f"{mode.name}, phase {phase + 1}"
+            print(f"latency, raw Zenoh relay ({label}): {figures}paced "
+                  f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates",
+                  flush=True)
         for child in (params, pub, relay):
             child.stop()
-        s = lat.summary
-        figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
-                   f"max {s['max']:.1f} ms; ") if "p99" in s else ""
-        print(f"latency, raw Zenoh relay ({mode.name}): {figures}paced "
-              f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates",
-              flush=True)
 
     def model_gets(self, svc: ServiceProcess) -> tuple[float, float, dict[str, Any]]:
         assert svc.session is not None
@@ -510,8 +535,8 @@ class Bench:
             f"(min-max) of {args.repeats} run(s) of {self.n_single:,} samples (the steady slope "
             f"of samples_applied, end-to-end when too few polls: the row says which), batches "
             f"of {max(1, args.repeats - 1)} run(s) (end-to-end), "
-            f"per device mode; latency is one paced phase of "
-            f"{args.latency_s:g} s at half the single rate; model get p50 of "
+            f"per device mode; latency is the phase of median p99 of {args.latency_phases} "
+            f"paced phase(s) of {args.latency_s:g} s at half the single rate; model get p50 of "
             f"{args.blocks} x 50 alternating gets per side.")
         if mode == "tiny":
             report.notes.append("--tiny: sizes far below the targets' scenario; it only "
@@ -533,6 +558,7 @@ def main() -> int:
     args.batch_plants = min(20 if tiny else 1_000, args.plants)
     args.batches = 1 if tiny else 4 if quick else 20
     args.latency_s = 0.5 if tiny else 3.0 if quick else 10.0
+    args.latency_phases = 1 if quick or tiny else 3
     args.warmup = 5 if tiny else 20 if quick else 50
     args.blocks = 2 if quick or tiny else 6
     args.run_timeout = 20.0 if tiny else 60.0 if quick else 180.0
