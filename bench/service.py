@@ -207,7 +207,7 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                + ("" if all(b.complete for b in mode.batches) else " INCOMPLETE"),
                f">= {_k(TARGETS['batch'])}/s", mode.batch_rate >= TARGETS["batch"],
                value=mode.batch_rate, limit=TARGETS["batch"], sense="min")
-    lat, relay = typical(mode.latency), typical(mode.relay)
+    lat, relay = _typical(mode.latency), _typical(mode.relay)
     if lat is not None:
         s = lat.summary
         figure = f"ParamUpdate latency at {_k(lat.sent_rate)} samples/s"
@@ -223,7 +223,7 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
 
 
-def typical(phases: list[Latency]) -> Latency | None:
+def _typical(phases: list[Latency]) -> Latency | None:
     """The phase with the median p99 of those that received ParamUpdates (of an even number,
     the higher of the two middle ones), or None."""
     measured = sorted((p for p in phases if "p99" in p.summary), key=lambda p: p.summary["p99"])
@@ -236,6 +236,10 @@ def _latency_figures(lat: Latency, phases: list[Latency]) -> str:
     each = [f"{p.summary['p99']:.2f}" for p in phases if "p99" in p.summary]
     spread_ = f" (phases {', '.join(each)})" if len(each) > 1 else ""
     return f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms{spread_}, max {s['max']:.1f} ms"
+
+
+def _phase_label(name: str, phase: int, phases: int) -> str:
+    return f"{name}, phase {phase + 1}" if phases > 1 else name
 
 
 # --- the run --------------------------------------------------------------------------------
@@ -330,13 +334,13 @@ class Bench:
             lat = latency_run(svc, pub, params, self.next_seq, rate, self.args.latency_s,
                               self.args.run_timeout)
             mode.latency.append(lat)
-            several = self.args.latency_phases > 1
-            label = f"{mode.name}, phase {phase + 1}" if several else mode.name
-            print(describe_latency(label, lat), flush=True)
+            print(describe_latency(_phase_label(mode.name, phase, self.args.latency_phases),
+                                   lat), flush=True)
 
     def relay(self, mode: Mode, undeclared: bool) -> None:
         """The latency phase's floor: the same devices and ParamUpdate subscriber through
-        the raw relay (`_service_roles.raw_relay`), at the rate of the mode's service phase."""
+        the raw relay (`_service_roles.raw_relay`), at the rate of the mode's service phases,
+        as many of them."""
         if not mode.latency:
             return
         every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
@@ -353,7 +357,7 @@ class Bench:
             s = lat.summary
             figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
                        f"max {s['max']:.1f} ms; ") if "p99" in s else ""
-            label = mode.name if len(mode.latency) == 1 else f"{mode.name}, phase {phase + 1}"
+            label = _phase_label(mode.name, phase, len(mode.latency))
             print(f"latency, raw Zenoh relay ({label}): {figures}paced "
                   f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates",
                   flush=True)

@@ -9,6 +9,7 @@ full runs are where targets are judged).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -17,6 +18,10 @@ import sys
 from pathlib import Path
 
 import pytest
+
+# The product's package first: once bench/ leads sys.path (run_all puts it there),
+# bench/service.py would shadow it for every test module collected after this one.
+import service  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
@@ -74,6 +79,38 @@ def test_report_names_a_script_that_did_not_complete() -> None:
                   "python -m bench", 91.0)
     assert "**service did not complete** (killed at its time bound" in text
     assert "BenchError: the service did not start" in text
+
+
+def test_latency_row_is_the_phase_of_median_p99() -> None:
+    from _service_procs import Latency
+
+    # bench/service.py by its path (the name `service` is the product's package); its own
+    # sys.path entries are undone, and it is registered while it runs for its dataclasses.
+    spec = importlib.util.spec_from_file_location("bench_service", ROOT / "bench" / "service.py")
+    assert spec is not None
+    assert spec.loader is not None
+    service_bench = importlib.util.module_from_spec(spec)
+    saved_path = list(sys.path)
+    sys.modules["bench_service"] = service_bench
+    try:
+        spec.loader.exec_module(service_bench)
+    finally:
+        sys.path[:] = saved_path
+        del sys.modules["bench_service"]
+
+    def phase(p99: float | None) -> Latency:
+        summary = {"used": 0} if p99 is None else {"p50": 1.0, "p99": p99, "max": p99 + 1.0}
+        return Latency(asked=1e4, sent_rate=1e4, seconds=10.0, backlog=0, summary=summary,
+                       published=0, dropped=0, rejected=0, gaps=0, settled=True)
+
+    phases = [phase(21.7), phase(8.4), phase(None), phase(12.5)]
+    typical = service_bench._typical(phases)
+    assert typical is phases[3]  # 8.4, 12.5, 21.7: the middle one; the empty phase left out
+    assert service_bench._typical([phase(None)]) is None
+    assert service_bench._typical([]) is None
+    figures = service_bench._latency_figures(typical, phases)
+    assert figures == "p50 1.00 ms, p99 12.50 ms (phases 21.70, 8.40, 12.50), max 13.5 ms"
+    assert "phases" not in service_bench._latency_figures(phases[1], phases[1:2])
 
 
 def test_tiny_mode_needs_an_explicit_output_directory() -> None:
