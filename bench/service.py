@@ -20,15 +20,20 @@ key, BLOCK). The ingest, latency and batch measurements are also run with device
 publishers routes other keys more slowly (with plant-first keys this had cost ≈ 2–3 ms per
 ParamUpdate at 10⁴ plants, with ``params/<id>`` 30–42 µs, with ``params/plant/<id>`` 7 µs;
 docs/ARCHITECTURE.md), and the second mode keeps that cost apart from the service's own. Each
-mode has its own raw baseline with the same publisher program and the same N, runs and
-batches. The session.put mode runs first.
+mode has its own raw baseline with the same publisher program and the same N and runs, and
+the raw and the service runs alternate (raw, service, raw, service, ...): the ratio is the
+median of the ratios of runs side by side, not of figures taken minutes apart (a run of the
+baselines first had measured raw 311k/s, and the service 97k/s three minutes later, on a
+machine whose speed had halved meanwhile). The session.put mode runs first.
 
 What is measured, per device mode:
 
 1. Raw baseline: a raw zenoh-python router process with one wildcard subscriber on
    ``wynda/@v1/sample/plant/*`` whose callback only counts, and the publisher process putting
    N single messages round-robin over the plant keys. The payloads are the very Sample bytes
-   of (2). Rate = (N - 1) / (last - first arrival), stamped in the subscriber.
+   of (2). Rate = (N - 1) / (last - first arrival), stamped in the subscriber. Its router and
+   publisher (a process of its own, beside the service's devices) are up only for the
+   single-sample runs, each run just before a service run.
 2. Service ingest of single Samples over the registered (2, 6) plants (Ψ sent by the device):
    N canonical Sample payloads, pre-encoded before timing, seq increasing per plant,
    round-robin. This process polls ``samples_applied`` at a fixed cadence (20 ms) and fits
@@ -170,6 +175,11 @@ class Mode:
         return statistics.median(self.raw)
 
     @property
+    def ratio(self) -> float:
+        """The median of service/raw over the runs side by side."""
+        return statistics.median(s.rate / r for s, r in zip(self.singles, self.raw, strict=True))
+
+    @property
     def single_rate(self) -> float:
         return statistics.median(s.rate for s in self.singles)
 
@@ -193,7 +203,7 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
     single = (spread([s.rate for s in mode.singles])
               + ("" if all(s.complete for s in mode.singles) else " INCOMPLETE"))
     report.row(single_figure, single, json=False)
-    ratio = mode.single_rate / mode.raw_rate
+    ratio = mode.ratio
     report.row("  ratio service/raw", f"{ratio:.2f}", f">= {TARGETS['ratio']}",
                ratio >= TARGETS["ratio"], figure=single_figure, wynda=single,
                peers={"raw Zenoh": raw}, ratio=f"{ratio:.2f}", value=mode.single_rate,
@@ -278,25 +288,22 @@ class Bench:
 
     # --- phases -----------------------------------------------------------------------------
 
-    def raw_mode(self, mode: Mode, undeclared: bool) -> None:
+    def single(self, svc: ServiceProcess, pub: Child, mode: Mode, undeclared: bool,
+               runs: int, per_plant: int, poll_s: float) -> None:
+        """`runs` single-sample runs through the service, each just after a raw baseline run
+        with the same publisher program and N (its router and publisher up for these only)."""
         ep = endpoint()
-        sub = self.child(f"raw-sub-{mode.name.split()[0]}", "raw-sub", "--listen", ep)
-        sub.wait("ready", 60.0)
-        pub, ready = self.pub(f"raw-pub-{mode.name.split()[0]}", ep, undeclared)
-        runs = [raw_baseline(pub, sub, self.n_single, self.next_seq)
-                for _ in range(self.args.repeats)]
-        pub.stop()
-        sub.stop()
-        mode.raw = [r["rate"] for r in runs]
-        lost = [self.n_single - r["count"] for r in runs]
-        print(f"raw pub->sub, {mode.name}: {spread(mode.raw)}, publisher "
-              f"{_k(statistics.median(r['pub_rate'] for r in runs))}/s, "
-              f"{ready['size']} B payloads, lost {lost}; publisher setup "
-              f"{ready['declare_s']:.1f} s", flush=True)
-
-    def single(self, svc: ServiceProcess, pub: Child, mode: Mode, runs: int, per_plant: int,
-               poll_s: float) -> None:
+        tag = mode.name.split()[0]
+        raw_sub = self.child(f"raw-sub-{tag}", "raw-sub", "--listen", ep)
+        raw_sub.wait("ready", 60.0)
+        raw_pub, ready = self.pub(f"raw-pub-{tag}", ep, undeclared)
         for _ in range(runs):
+            r = raw_baseline(raw_pub, raw_sub, self.n_single, self.next_seq)
+            mode.raw.append(r["rate"])
+            print(f"raw pub->sub, {mode.name}: {_k(r['rate'])}/s, publisher "
+                  f"{_k(r['pub_rate'])}/s, {ready['size']} B payloads, lost "
+                  f"{self.n_single - r['count']}; publisher setup {ready['declare_s']:.1f} s",
+                  flush=True)
             s = ingest(svc, pub, {"cmd": "single", "lo": 0, "seq": self.next_seq.tolist(),
                                   "per_plant": per_plant}, per_plant * self.P,
                        self.args.run_timeout, poll_s)
@@ -309,6 +316,8 @@ class Bench:
                   f"rejected {s.rejected}, dup {s.duplicates}, gaps {s.gaps}", flush=True)
             if not svc.settle(self.args.run_timeout):
                 print("  the service did not settle", flush=True)
+        raw_pub.stop()
+        raw_sub.stop()
 
     def batches(self, svc: ServiceProcess, pub: Child, mode: Mode, runs: int, batches: int,
                 poll_s: float) -> None:
@@ -408,10 +417,6 @@ class Bench:
         declared = Mode("declared publishers")
         undeclared = Mode("session.put devices")
 
-        # 1. raw baselines
-        self.raw_mode(declared, undeclared=False)
-        self.raw_mode(undeclared, undeclared=True)
-
         # 6. memory, while the service is fresh; registration before any device connects
         svc = ServiceProcess(endpoint(), self.work / "data", self.logs)
         self.services.append(svc)
@@ -473,7 +478,7 @@ class Bench:
         # 2-4 with session.put devices (the service's own capacity)
         params = self.child("params-sub", "params-sub", "--connect", svc.endpoint)
         params.wait("ready", 60.0)
-        self.single(svc, pub, undeclared, args.repeats, self.per_plant, 0.02)
+        self.single(svc, pub, undeclared, True, args.repeats, self.per_plant, 0.02)
         self.latency(svc, pub, params, undeclared)
         self.batches(svc, pub, undeclared, max(1, args.repeats - 1), args.batches, 0.02)
         pub.stop()
@@ -486,7 +491,7 @@ class Bench:
         declared.declare_s = float(ready["declare_s"])
         print(f"declared {P:,} publishers on the service in {declared.declare_s:.1f} s",
               flush=True)
-        self.single(svc, pub, declared, args.repeats, self.per_plant, 0.02)
+        self.single(svc, pub, declared, False, args.repeats, self.per_plant, 0.02)
         self.latency(svc, pub, params, declared)
         self.batches(svc, pub, declared, max(1, args.repeats - 1), args.batches, 0.02)
         pub.stop()
