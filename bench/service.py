@@ -171,10 +171,6 @@ class Mode:
     declare_s: float = 0.0
 
     @property
-    def raw_rate(self) -> float:
-        return statistics.median(self.raw)
-
-    @property
     def ratio(self) -> float:
         """The median of service/raw over the runs side by side."""
         return statistics.median(s.rate / r for s, r in zip(self.singles, self.raw, strict=True))
@@ -207,7 +203,8 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
     report.row("  ratio service/raw", f"{ratio:.2f}", f">= {TARGETS['ratio']}",
                ratio >= TARGETS["ratio"], figure=single_figure, wynda=single,
                peers={"raw Zenoh": raw}, ratio=f"{ratio:.2f}", value=mode.single_rate,
-               limit=TARGETS["ratio"] * mode.raw_rate, sense="min")
+               # (the limit the pairs' ratio implies, so that value / limit = ratio / target)
+               limit=TARGETS["ratio"] * mode.single_rate / ratio, sense="min")
     dropped = sum(s.dropped for s in mode.singles)
     rejected = sum(s.rejected for s in mode.singles)
     report.row("  queue_dropped / samples_rejected", f"{dropped} / {rejected}", "0 / 0",
