@@ -14,7 +14,9 @@ Then the service's hot paths (msgpack only): 2,000 single-Sample messages of as 
 sample; a 100-sample SampleBatch with Ψ as the worker decodes it (``decode_samples_fast``:
 the positional parser of our own layout, "after"), the same call with that parser switched
 off (the general fast path it falls back to, "before") and the model path, µs per message
-(and per sample in a summary line); and a ParamUpdate encoded through the model, directly
+(and per sample in a summary line); 300 distinct such batches (4 MB, as in one micro-batch of
+the worker's: out of cache) one by one and at once (``decode_canonical_batches``), µs per
+sample; and a ParamUpdate encoded through the model, directly
 (``encode_param_update``) and 1,000 at once (``encode_param_updates``, µs per message).
 Targets (issue "wire contract"): single Sample ≤ 3 µs, batch ≤ 0.1 µs/sample, fast path,
 msgpack; 2,000 singles at once ≤ 0.3 µs/sample; a 100-sample batch ≤ 8 µs per message
@@ -47,6 +49,7 @@ from schemas.codec import (
     SampleLayout,
     decode,
     decode_batch_fast,
+    decode_canonical_batches,
     decode_canonical_samples,
     decode_sample_fast,
     decode_samples_fast,
@@ -63,12 +66,14 @@ TARGETS = {("decode single", "fast (PlantSpec)"): 3.0, ("decode batch", "fast (P
            ("encode ParamUpdate", "encode_param_update"): 2.0}
 SINGLES = 2000  # messages of the "decode 2000 singles" case
 WORKER_K = 100  # samples of the "decode 100-batch" case (per message: one call)
+BATCHES = 300  # messages of WORKER_K samples of the "decode 300 batches" case
 UPDATES = 1000  # rows of encode_param_updates
 #: Items one call of a case handles (its time is divided by this; 0: the batch's K), and the
 #: unit printed; other cases handle one message.
 PER: dict[str, tuple[int, str]] = {"decode batch": (0, "per sample"),
                                    "encode batch": (0, "per sample"),
-                                   "decode 2000 singles": (SINGLES, "per sample")}
+                                   "decode 2000 singles": (SINGLES, "per sample"),
+                                   "decode 300 batches": (BATCHES * WORKER_K, "per sample")}
 
 
 def per_call(case: str, path: str) -> tuple[int, str]:
@@ -166,6 +171,17 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
     def model_path() -> None:
         layout.spec.check_batch(decode(worker, enc, SampleBatch))
 
+    many = [encode(SampleBatch(seq=list(range(100_000 + i * WORKER_K, 100_000 + (i + 1) * WORKER_K)),
+                               t=0.01 * np.arange(WORKER_K), y=rng.normal(size=(WORKER_K, 2)),
+                               psi=rng.normal(size=(WORKER_K, 2, 6)))) for i in range(BATCHES)]
+
+    def batches_one_by_one() -> None:
+        for payload in many:
+            decode_samples_fast(payload, enc, layout)
+
+    def batches_at_once() -> None:
+        assert decode_canonical_batches(many, layout).ok.all()
+
     a, b = positional(), general()
     assert all(x is y is None or (x is not None and y is not None and x.tobytes() == y.tobytes())
                for x, y in zip(a, b, strict=True)), "the two paths disagree"
@@ -186,6 +202,8 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
         ("decode 100-batch", "model path"): {"msgpack": model_path},
         ("decode 100-batch", "general fast path"): {"msgpack": general},
         ("decode 100-batch", "decode_samples_fast"): {"msgpack": positional},
+        ("decode 300 batches", "decode_samples_fast ×N"): {"msgpack": batches_one_by_one},
+        ("decode 300 batches", "decode_canonical_batches"): {"msgpack": batches_at_once},
         ("encode ParamUpdate", "model + encode"): {
             "msgpack": lambda: encode(ParamUpdate(**fields))},
         ("encode ParamUpdate", "encode (built model)"): {"msgpack": lambda: encode(update)},

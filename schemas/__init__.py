@@ -5,12 +5,15 @@ identically by a device that sends it and by the service that builds it from y a
 """
 
 from schemas.codec import (
+    BatchBlock,
+    CanonicalBatches,
     CanonicalSamples,
     FastBatch,
     FastSample,
     SampleLayout,
     decode,
     decode_batch_fast,
+    decode_canonical_batches,
     decode_canonical_samples,
     decode_sample_fast,
     decode_samples_fast,
@@ -24,7 +27,9 @@ from schemas.errors import InvalidArgumentError, LibraryError, SchemaError, Wynd
 from schemas.library import CandidateLibrary, default_names, polynomial_terms
 
 __all__ = [
+    "BatchBlock",
     "CandidateLibrary",
+    "CanonicalBatches",
     "CanonicalSamples",
     "FastBatch",
     "FastSample",
@@ -35,6 +40,7 @@ __all__ = [
     "WyndaError",
     "decode",
     "decode_batch_fast",
+    "decode_canonical_batches",
     "decode_canonical_samples",
     "decode_sample_fast",
     "decode_samples_fast",

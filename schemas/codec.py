@@ -20,6 +20,8 @@ Public API
 ``decode_canonical_samples(payloads, layout) -> CanonicalSamples``
     Many single-Sample msgpack payloads of one plant layout at once, vectorised; decodes the
     rows in the exact layout :func:`encode` writes (the rest is left to the per-message path).
+``decode_canonical_batches(payloads, layout) -> CanonicalBatches``
+    The same for SampleBatch payloads: blocks of equal-sized batches read as byte matrices.
 ``encode_param_update(plant_id, epoch, seq, t, theta, theta_std, x_hat, innovation, nis)``
     ``encode(ParamUpdate(...))`` without the model: the same bytes, the same refusals.
     ``encode_param_updates`` does N of them at once from (N, ·) columns.
@@ -142,6 +144,8 @@ __all__ = [
     "MAX_NDIM",
     "MAX_STR_BYTES",
     "MSGPACK_ENCODING",
+    "BatchBlock",
+    "CanonicalBatches",
     "CanonicalSamples",
     "FastBatch",
     "FastSample",
@@ -149,6 +153,7 @@ __all__ = [
     "SampleLayout",
     "decode",
     "decode_batch_fast",
+    "decode_canonical_batches",
     "decode_canonical_samples",
     "decode_sample_fast",
     "decode_samples_fast",
@@ -1976,6 +1981,151 @@ def _finite_column(payload: bytes, start: int, stop: int, shape: tuple[int, ...]
     if (0x7F in top or 0xFF in top) and not _all_finite(data):
         return None
     return _wrap(shape, _F8, data)
+
+
+class BatchBlock(NamedTuple):
+    """G SampleBatch payloads of one size and structure, decoded together
+    (:func:`decode_canonical_batches`): ``rows`` (G,) which of the payloads, increasing;
+    ``seq`` (G, K) int64, ``t`` (G, K), ``y`` (G, K, n), ``u`` (G, K, m) or None, ``psi``
+    (G, K, n, p) or None. Row g holds, bit for bit, what ``decode_samples_fast`` returns for
+    payload ``rows[g]``. Fresh, C-contiguous, aligned arrays the caller owns."""
+
+    rows: IntArray
+    seq: IntArray
+    t: FloatArray
+    y: FloatArray
+    u: FloatArray | None
+    psi: FloatArray | None
+
+
+class CanonicalBatches(NamedTuple):
+    """N SampleBatch payloads of one plant layout, decoded block by block
+    (:func:`decode_canonical_batches`). ``ok`` (N,): the payloads decoded here, each in exactly
+    one of ``blocks``; the others are left to the per-message path."""
+
+    ok: BoolArray
+    blocks: list[BatchBlock]
+
+
+#: Payloads of one size tried as a block's reference before the size is left to the
+#: per-message path (a bad first payload must not send its well-formed peers there).
+_REFERENCE_TRIES: Final = 3
+
+
+def decode_canonical_batches(payloads: Sequence[bytes], layout: SampleLayout | PlantSpec
+                             ) -> CanonicalBatches:
+    """Many SampleBatch msgpack payloads for plants of one layout, decoded at once.
+
+    Why: a positional parse of one 100-sample (2, 6) batch (`_canonical_batch`) costs
+    ≈ 26 µs, ≈ 0.26 µs a sample, as much as the detector, though such payloads, when our
+    own encoder wrote them with one seq width throughout, differ only in their values. So
+    the payloads are grouped by length; within a group, one payload the positional parser
+    accepts is the reference, the group is read as a (G, length) byte matrix, and a row is
+    accepted exactly when it has the reference's bytes wherever the reference has a fixed
+    byte (the map and array headers, seq's uint marker before each int, the field keys and
+    ext headers), seq's ints are ≤ 2^63-1 and strictly increasing, and every value is
+    finite. Such a row is one `_canonical_batch` accepts (same K, same seq width, hence the
+    same plan), and its values are read at the same offsets, so they are bit-identical.
+
+    Every row not accepted (another size or structure, mixed seq widths, a bad value, not a
+    bytes object) is left to the caller: ``decode_samples_fast`` per message gives its verdict
+    and error. Nothing here raises for a payload.
+    """
+    layout = _layout(layout)
+    count = len(payloads)
+    ok = np.zeros(count, dtype=np.bool_)
+    blocks: list[BatchBlock] = []
+    lengths = _payload_lengths(payloads)
+    if count and lengths.count(lengths[0]) == count:  # the usual case
+        groups: list[tuple[int, IntArray | None]] = [(lengths[0], None)]
+    else:
+        sizes = np.array(lengths, dtype=np.int64)
+        groups = [(size, np.flatnonzero(sizes == size)) for size in set(lengths)]
+    for size, rows in groups:
+        if size <= 11 or (rows is not None and rows.shape[0] < 2):
+            continue  # (not bytes, or alone: the per-message parser is as quick)
+        chosen = payloads if rows is None else _pick(payloads, rows)
+        block = _batch_block(chosen, np.arange(count, dtype=np.int64) if rows is None else rows,
+                             size, layout)
+        if block is not None:
+            ok[block.rows] = True
+            blocks.append(block)
+    return CanonicalBatches(ok, blocks)
+
+
+def _batch_block(chosen: Sequence[bytes], rows: IntArray, size: int, layout: SampleLayout
+                 ) -> BatchBlock | None:
+    """The rows of `chosen` (payloads `rows`, all `size` bytes long) with the structure of a
+    reference among them, decoded; None if no reference was found or no row matches."""
+    for index in range(min(_REFERENCE_TRIES, len(chosen))):
+        structure = _batch_structure(chosen[index], layout)
+        if structure is not None:
+            break
+    else:
+        return None
+    at, first, width, K, end, plan = structure
+    G = len(chosen)
+    matrix = np.frombuffer(b"".join(chosen), np.uint8).reshape(G, size)
+    reference = matrix[index]
+    # The fixed bytes: headers before seq, and after it the keys / ext headers around values.
+    fixed = [np.arange(at)]
+    for start, stop in ((0, plan.t0), (plan.t1, plan.y0),
+                        (plan.y1, plan.u1 if plan.u0 is None else plan.u0),
+                        (plan.u1, plan.tail if plan.psi0 is None else plan.psi0)):
+        fixed.append(np.arange(end + start, end + stop))
+    where = np.concatenate(fixed)
+    good = (matrix[:, where] == reference[where]).all(axis=1)
+    ints = matrix[:, at:end]
+    if width == 0:
+        good &= (ints < 0x80).all(axis=1)
+        seq = ints.astype(_I8)
+    else:
+        cells = ints.reshape(G, K, width + 1)
+        good &= (cells[:, :, 0] == first).all(axis=1)
+        values = np.ascontiguousarray(cells[:, :, 1:]).view(_BE_UINTS[width]).reshape(G, K)
+        if width == 8:
+            good &= (values <= np.uint64(_SEQ_MAX)).all(axis=1)
+        seq = values.astype(_I8)
+    if K > 1:
+        good &= (seq[:, 1:] > seq[:, :-1]).all(axis=1)
+
+    def column(start: int, stop: int, shape: tuple[int, ...]) -> FloatArray:
+        values: FloatArray = np.ascontiguousarray(
+            matrix[:, end + start : end + stop]).view(_F8).reshape(G, *shape)
+        return values
+
+    t = column(plan.t0, plan.t1, plan.t_shape)
+    y = column(plan.y0, plan.y1, plan.y_shape)
+    u = None if plan.u0 is None else column(plan.u0, plan.u1, plan.u_shape)
+    psi = None if plan.psi0 is None else column(plan.psi0, plan.tail, plan.psi_shape)
+    for found in (t, y, u, psi):  # one quick test in the usual case (all finite)
+        if found is not None and not np.isfinite(found).all():
+            good &= np.isfinite(found.reshape(G, -1)).all(axis=1)
+    if good.all():
+        return BatchBlock(rows, seq, t, y, u, psi)
+    keep = np.flatnonzero(good)
+    if keep.shape[0] == 0:
+        return None
+    return BatchBlock(rows[keep], seq[keep], t[keep], y[keep],
+                      None if u is None else u[keep], None if psi is None else psi[keep])
+
+
+def _batch_structure(payload: bytes, layout: SampleLayout
+                     ) -> tuple[int, int, int, int, int, _BatchPlan] | None:
+    """(where seq's ints start, their first byte, their width, K, where they end, the plan) of
+    a payload `_canonical_batch` accepts with one seq width throughout; None otherwise."""
+    if _canonical_batch(payload, layout) is None:
+        return None
+    head = payload[8]
+    K, at = (head - 0x90, 9) if head != 0xDC else (payload[9] << 8 | payload[10], 11)
+    first = payload[at]
+    width = _SEQ_WIDTHS[first]
+    end = at + (width + 1) * K
+    uniform = (payload[at:end].isascii() if width == 0
+               else payload[at:end:width + 1].count(first) == K)
+    if not uniform:
+        return None  # mixed widths (a seq crossing 128, 256, 2^16 or 2^32): per message
+    return at, first, width, K, end, layout.canonical.plans.batches[K][len(payload) - end]
 
 
 def _fast_plain(data: object, encoding: str) -> tuple[Any, bytes, Format]:

@@ -1147,6 +1147,9 @@ class Fleet:
     def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes, int]],
                           by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
                           now: float) -> None:
+        """msgpack messages for plants of one layout: single Samples and then SampleBatches
+        decoded together where they are in our encoder's exact layout (one vectorised pass
+        instead of ≈ 2 µs a Sample, ≈ 26 µs a 100-sample batch), the rest one by one."""
         if len(items) < _VECTOR_MIN:
             for plant, payload, arrival in items:
                 self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group,
@@ -1167,7 +1170,26 @@ class Fleet:
             rows.y.append(decoded.y[index])
             rows.u.append(None if decoded.u is None else decoded.u[index])
             rows.psi.append(None if decoded.psi is None else decoded.psi[index])
-        for i in np.flatnonzero(~ok).tolist():
+        rest = np.flatnonzero(~ok)
+        if rest.shape[0] >= _VECTOR_MIN:  # SampleBatches, most likely: decoded block by block
+            batches = codec.decode_canonical_batches([items[i][1] for i in rest.tolist()],
+                                                     layout)
+            for block in batches.blocks:
+                good = [items[i] for i in rest[block.rows].tolist()]
+                G, K = block.seq.shape
+                result.received += G * K
+                rows.slots.extend(plant.slot for plant, _, _ in good)
+                rows.counts.extend([K] * G)
+                rows.arrival.extend(arrival for _, _, arrival in good)
+                rows.seq.append(block.seq.reshape(-1))
+                rows.t.append(block.t.reshape(-1))
+                rows.y.append(block.y.reshape(G * K, block.y.shape[2]))
+                rows.u.append(None if block.u is None
+                              else block.u.reshape(G * K, block.u.shape[2]))
+                rows.psi.append(None if block.psi is None
+                                else block.psi.reshape(G * K, *block.psi.shape[2:]))
+            rest = rest[~batches.ok]
+        for i in rest.tolist():
             plant, payload, arrival = items[i]
             self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group, result,
                              now)
@@ -1203,13 +1225,16 @@ class Fleet:
             # Each plant's rows in arrival order (messages decoded by different paths are
             # collected out of order; the arrival key, message index · stride + row, restores
             # it).
-            if total:
+            message_slots = np.asarray(rows.slots, dtype=np.int64)
+            if bool((message_slots[1:] > message_slots[:-1]).all()):
+                # One message a plant, in slot order (a micro-batch of SampleBatches, as the
+                # devices sent them): sorted already (a lexsort of 33,300 rows is ≈ 2 ms).
+                order = np.arange(total)
+            else:
                 within = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
                 arrival = np.repeat(np.asarray(rows.arrival, dtype=np.int64) * _ARRIVAL_STRIDE,
                                     counts) + within
                 order = np.lexsort((arrival, slots))
-            else:
-                order = np.empty(0, dtype=np.int64)
             slots, seq = slots[order], seq[order]
             starts = np.ones(total, dtype=bool)
             starts[1:] = slots[1:] != slots[:-1]
@@ -1274,16 +1299,21 @@ class Fleet:
         # once, through `source`. When each message is a whole run of a plant of its own
         # (the usual micro-batch of SampleBatches: all rows applied, one message a plant),
         # the messages concatenated in slot order are that gather, in one copy instead of
-        # two (≈ 40 ns a (2, 6) row with Ψ).
+        # two (≈ 40 ns a (2, 6) row with Ψ); when they were decoded as one block already in
+        # that order, the block is the gather, without a copy.
         runs, parts = _runs(slots, one_each)
-        by_message: list[int] | None = None
+        in_order = more is None and slots.shape[0] == total and bool(
+            (source[1:] > source[:-1]).all())  # every row, none moved: `source` is 0, 1, …
+        message_order: list[int] | None = None
         if (more is None and slots.shape[0] == total
                 and len(rows.seq) == len(rows.counts) == runs.shape[0] - 1):
-            by_message = np.argsort(np.asarray(rows.slots, dtype=np.int64)).tolist()
+            message_order = np.argsort(np.asarray(rows.slots, dtype=np.int64)).tolist()
 
         def gather(columns: list[np.ndarray]) -> np.ndarray:
-            if by_message is not None:
-                return np.concatenate([columns[i] for i in by_message])
+            if len(columns) == 1:  # (one block of decoded messages: no concatenation)
+                return columns[0] if in_order else columns[0][source]
+            if message_order is not None:
+                return np.concatenate([columns[i] for i in message_order])
             return np.concatenate(columns)[source]
 
         t = gather(rows.t)

@@ -1069,3 +1069,143 @@ def test_anything_but_msgpack_bytes_takes_the_general_path() -> None:
             assert_same_outcome(outcome(partial(fast, data, MSGPACK, layout)), want)
     for encoding in ("zenoh/bytes", "application/msgpack;v1"):
         assert_same_outcome(codec.decode_batch_fast(payload, encoding, layout), batch)
+
+
+# --- decode_canonical_batches -------------------------------------------------------------------
+#
+# Its contract: a payload is ok only if the positional parser accepts it, and then every value is
+# bit for bit what ``decode_samples_fast`` returns (itself checked against the model above); the
+# payloads it leaves are the caller's. Our own encoder's batches of one size are all decoded.
+
+
+def block_rows(result: codec.CanonicalBatches, payloads: list[Any],
+               layout: SampleLayout) -> None:
+    """Every claim of the contract, block by block and row by row."""
+    assert result.ok.shape == (len(payloads),)
+    assert result.ok.dtype == np.bool_
+    seen = np.concatenate([b.rows for b in result.blocks]) if result.blocks else np.empty(0)
+    assert sorted(seen.tolist()) == np.flatnonzero(result.ok).tolist()  # each ok row once
+    for block in result.blocks:
+        G = block.rows.shape[0]
+        assert (np.diff(block.rows) > 0).all()
+        K = block.seq.shape[1]
+        assert block.seq.shape == (G, K)
+        assert block.seq.dtype == np.int64
+        assert block.t.shape == (G, K)
+        assert block.y.shape == (G, K, layout.n)
+        assert block.u is None or block.u.shape == (G, K, layout.m)
+        assert block.psi is None or block.psi.shape == (G, K, layout.n, layout.p)
+        for array in block[1:]:
+            if array is not None:
+                assert array.flags.c_contiguous
+                assert array.flags.aligned
+        for g, row in enumerate(block.rows.tolist()):
+            assert canonical_batch(payloads[row], layout), row
+            fast = codec.decode_samples_fast(payloads[row], MSGPACK, layout)
+            assert block.seq[g].tolist() == fast.seq.tolist()
+            for name in ("t", "y", "u", "psi"):
+                mine = getattr(block, name)
+                assert same(None if mine is None else mine[g], getattr(fast, name)), name
+
+
+def test_our_own_batches_of_one_size_decode_as_one_block() -> None:
+    rng = np.random.default_rng(21)
+    for layout in BATCH_LAYOUTS:
+        for K in (1, 15, 16, 100):
+            for start in (0, 1000, 70_000, 2**40):  # fixints, uint 16, uint 32, uint 64
+                with_u = layout.inputs_required or layout.m > 0
+                payloads = []
+                for i in range(5):
+                    t, y, u, psi = columns(layout, K, rng)
+                    base = start + i * K if start else (i * K) % (129 - K)  # (fixints)
+                    seq = list(range(base, base + K))
+                    payloads.append(encode(SampleBatch(
+                        seq=seq, t=t, y=y, u=u if with_u else None,
+                        psi=None if layout.library else psi)))
+                assert len({len(x) for x in payloads}) == 1
+                result = codec.decode_canonical_batches(payloads, layout)
+                block_rows(result, payloads, layout)
+                assert result.ok.all(), (layout, K, start)
+                assert len(result.blocks) == 1
+    assert codec.decode_canonical_batches([], LAYOUTS["psi (2, 6)"]).blocks == []
+
+
+def test_other_sizes_mixed_widths_bad_values_and_non_bytes_are_left_to_the_caller() -> None:
+    layout = LAYOUTS["psi (2, 6)"]
+    rng = np.random.default_rng(22)
+
+    def batch(seq: list[int]) -> bytes:
+        K = len(seq)
+        _, y, _, psi = columns(layout, K, rng)
+        return encode(SampleBatch(seq=seq, t=np.arange(K) * 0.01, y=y, psi=psi))
+
+    good = [batch(list(range(1000 + 10 * i, 1010 + 10 * i))) for i in range(6)]
+    crossing = batch(list(range(60_000 + 65_530 - 60_000, 65_540)))  # uint 16 then uint 32
+    widths = batch(list(range(250, 260)))  # uint 8 then uint 16, one byte shorter than good
+    nan = bytearray(good[0])
+    nan[-2:] = b"\xf8\x7f"  # the last Ψ value NaN
+    short = batch(list(range(7)))
+    lone = batch(list(range(5000, 5008)))
+    payloads: list[Any] = [*good[:3], bytes(nan), crossing, widths, bytearray(good[3]), short,
+                           *good[3:], lone, None]
+    result = codec.decode_canonical_batches(payloads, layout)
+    block_rows(result, payloads, layout)
+    assert np.flatnonzero(result.ok).tolist() == [0, 1, 2, 8, 9, 10]
+    assert not canonical_batch(bytes(nan), layout)
+    assert canonical_batch(crossing, layout)  # (valid, and positional: but not uniform)
+    # A bad first payload of a size is not the reference: its peers are still decoded.
+    bad_first = bytearray(good[0])
+    bad_first[1] ^= 0x01  # "v" → "w": a fixed byte
+    result = codec.decode_canonical_batches([bytes(bad_first), *good[1:]], layout)
+    assert result.ok.tolist() == [False] + [True] * 5
+    block_rows(result, [bytes(bad_first), *good[1:]], layout)
+
+
+@pytest.mark.parametrize("name", ["psi+u (1, 3)", "lib (1, 2)", "psi (2, 6)"])
+def test_every_byte_of_a_batch_mutated_among_its_peers(name: str) -> None:
+    """Each byte of one batch changed in turn, the batch placed among unchanged peers of its
+    size: a fixed byte changed is never decoded here, a value changed (finite) always is, and
+    whatever is decoded is what the positional parser gives."""
+    layout = LAYOUTS[name]
+    K = 5
+    n, m, p = layout.n, layout.m, layout.p
+    rng = np.random.default_rng(23)
+    values = rng.choice([0.25, -1.0, 1.5, -3.0], 8 * K * (1 + n + m + n * p))
+    t, rest = values[:K], values[K:]
+    y = rest[: K * n].reshape(K, n)
+    u = rest[K * n : K * (n + m)].reshape(K, m) if m else None
+    psi = None if layout.library else rest[K * (n + m) : K * (n + m + n * p)].reshape(K, n, p)
+    payload = encode(SampleBatch(seq=[300, 301, 302, 400, 9000], t=t, y=y, u=u, psi=psi))
+    peer = encode(SampleBatch(seq=[1000, 1001, 1002, 1003, 1004], t=t, y=y, u=u, psi=psi))
+    assert len(peer) == len(payload)
+    seq_bytes, value_bytes = _value_ranges(payload, layout)
+    for at in range(len(payload)):
+        for change in (0x01, 0x10, 0x80):
+            changed = payload[:at] + bytes((payload[at] ^ change,)) + payload[at + 1 :]
+            batch = [peer, changed, peer]
+            result = codec.decode_canonical_batches(batch, layout)
+            assert result.ok[0]
+            assert result.ok[2]
+            block_rows(result, batch, layout)
+            if at in value_bytes:
+                assert result.ok[1], (at, change)
+            elif at not in seq_bytes:
+                assert not result.ok[1], (at, change)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=batch_cases())
+def test_random_batches_and_their_mutations_decode_as_the_positional_parser(
+    case: tuple[bytes, SampleLayout, bool],
+) -> None:
+    payload, layout, untouched = case
+    payloads = [payload, payload, payload]
+    result = codec.decode_canonical_batches(payloads, layout)
+    block_rows(result, payloads, layout)
+    assert len(set(result.ok.tolist())) == 1  # copies: one verdict
+    if untouched and canonical_batch(payload, layout):
+        seq = codec.decode_samples_fast(payload, MSGPACK, layout).seq
+        marker = {codec._SEQ_WIDTHS[payload[11 if payload[8] == 0xDC else 9]]}
+        widths = {0 if x < 128 else 1 if x < 256 else 2 if x < 2**16 else 4 if x < 2**32
+                  else 8 for x in seq.tolist()}
+        assert result.ok.all() == (widths == marker)  # one seq width: decoded here

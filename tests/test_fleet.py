@@ -19,7 +19,14 @@ import numpy as np
 import pytest
 
 from client.systems import get_system
-from schemas.codec import JSON_ENCODING, MSGPACK_ENCODING, Format, decode, encode
+from schemas.codec import (
+    JSON_ENCODING,
+    MSGPACK_ENCODING,
+    CanonicalBatches,
+    Format,
+    decode,
+    encode,
+)
 from schemas.errors import InvalidArgumentError
 from schemas.messages import (
     DriftAlert,
@@ -31,6 +38,7 @@ from schemas.messages import (
     Sample,
     SampleBatch,
 )
+from service import _fleet
 from service._fleet import (
     Fleet,
     FleetFullError,
@@ -184,7 +192,6 @@ def test_large_micro_batch_split_over_cores_is_bit_identical(
     """A micro-batch of at least PARALLEL_MIN_ROWS rows is stepped (and watched for drift)
     in groups of plants run concurrently: every plant, every ParamUpdate and every detector
     equal the serial run and the offline observer, bit for bit."""
-    from service import _fleet
     spec = psi_spec(every=7)
     streams = [device_stream(f"big-{i}", seed=300 + i, n_samples=40 + i % 5) for i in range(61)]
     messages = [s.batch(a, min(a + 20, s.Y.shape[0])) for a in range(0, 45, 20)
@@ -260,10 +267,10 @@ def test_one_row_per_plant_matches_the_general_bookkeeping(
 def test_one_batch_per_plant_matches_the_general_gather(monkeypatch: pytest.MonkeyPatch
                                                         ) -> None:
     """A micro-batch in which every message is a whole SampleBatch of a plant of its own
-    (arrival order shuffled) has its columns gathered message by message; one more message,
-    an old batch of one of the plants (all duplicates), sends the same rows through the
-    general gather. States, ParamUpdates and counters are the same either way, and equal to
-    the samples ingested one message at a time."""
+    (arrival order shuffled), decoded message by message, has its columns gathered message
+    by message; one more message, an old batch of one of the plants (all duplicates), sends
+    the same rows through the general gather. States, ParamUpdates and counters are the same
+    either way, and equal to the samples ingested one message at a time."""
     spec = psi_spec(every=4)
     streams = [device_stream(f"b{i}", seed=400 + i, n_samples=30) for i in range(12)]
     whole, general, single = (fleet_with(streams, spec) for _ in range(3))
@@ -278,10 +285,13 @@ def test_one_batch_per_plant_matches_the_general_gather(monkeypatch: pytest.Monk
         gathers.append(isinstance(parts, list) and len(parts) == len(shuffled))
         return concatenate(parts, *args, **kw)
 
+    # (batches of equal size would be decoded as a block: here each is decoded on its own)
+    monkeypatch.setattr(_fleet.codec, "decode_canonical_batches", lambda payloads, _: (
+        CanonicalBatches(np.zeros(len(payloads), dtype=bool), [])))
     monkeypatch.setattr(np, "concatenate", spy)
     fast = whole.ingest(shuffled, now=2.0)
     assert any(gathers)  # the message-by-message gather ran
-    monkeypatch.setattr(np, "concatenate", concatenate)
+    monkeypatch.undo()
     slow = general.ingest([*shuffled, streams[3].batch(1, 4)], now=2.0)
     assert slow.duplicates == 3
     one_by_one = [single.ingest([m], now=2.0) for m in shuffled]
@@ -296,6 +306,64 @@ def test_one_batch_per_plant_matches_the_general_gather(monkeypatch: pytest.Monk
         assert snap(whole.observer(s.plant_id)) == snap(general.observer(s.plant_id)) == snap(
             single.observer(s.plant_id))
 
+
+@pytest.mark.parametrize("arrival", ["slot order", "shuffled", "with a duplicate batch"])
+def test_batches_decoded_as_a_block_match_one_message_at_a_time(
+        arrival: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Equal-sized SampleBatches of our encoder's layout, one a plant, are decoded as one
+    block (`decode_canonical_batches`); with the plants in slot order the block itself is
+    what is stepped, without a sort or a gather. A malformed batch of the same size among
+    them (NaN in y) is refused alone, as one by one. Whatever the arrival order, states,
+    ParamUpdates, ErrorReports and counters equal those of the messages ingested one at a
+    time."""
+    spec = psi_spec(every=4)
+    streams = [device_stream(f"k{i:02d}", seed=500 + i, n_samples=40) for i in range(12)]
+    block, single = fleet_with(streams, spec), fleet_with(streams, spec)
+    for fleet in (block, single):
+        fleet.ingest([s.batch(0, 10) for s in streams], now=1.0)
+    messages = [s.batch(10, 30) for s in streams]
+    plant_id, payload, encoding = messages[4]
+    value = struct.pack("<d", streams[4].Y[12, 1])
+    assert payload.count(value) == 1
+    messages[4] = (plant_id, payload.replace(value, struct.pack("<d", np.nan)), encoding)
+    if arrival == "shuffled":
+        messages = [messages[i] for i in (7, 2, 11, 0, 5, 9, 1, 4, 10, 3, 8, 6)]
+    elif arrival == "with a duplicate batch":
+        messages.append(streams[3].batch(0, 20))  # all applied before or just now: duplicates
+    decoded: list[int] = []
+    real = _fleet.codec.decode_canonical_batches
+
+    def spy(payloads: Sequence[bytes], layout: Any) -> CanonicalBatches:
+        found = real(payloads, layout)
+        decoded.append(int(found.ok.sum()))
+        return found
+
+    sorts: list[int] = []
+    lexsort = np.lexsort
+
+    def counted(keys: Any, *args: Any, **kw: Any) -> np.ndarray:
+        sorts.append(1)
+        return lexsort(keys, *args, **kw)
+
+    monkeypatch.setattr(_fleet.codec, "decode_canonical_batches", spy)
+    monkeypatch.setattr(np, "lexsort", counted)
+    together = block.ingest(messages, now=2.0)
+    monkeypatch.undo()
+    assert decoded == [11 if arrival != "with a duplicate batch" else 12]  # all but the NaN
+    assert bool(sorts) == (arrival != "slot order")
+    one_by_one = [single.ingest([m], now=2.0) for m in messages]
+    for field in ("applied", "duplicates", "gaps", "rejected", "received"):
+        assert getattr(together, field) == sum(getattr(r, field) for r in one_by_one), field
+    assert together.rejected == 1
+    assert sorted(together.out.params) == sorted(
+        item for r in one_by_one for item in r.out.params)
+    assert together.out.params
+    assert sorted((pid, rep.code, rep.seq) for pid, _, rep in together.out.errors) == sorted(
+        (pid, rep.code, rep.seq) for r in one_by_one for pid, _, rep in r.out.errors)
+    for s in streams:
+        assert snap(block.observer(s.plant_id)) == snap(single.observer(s.plant_id))
+        assert encode(block.model(s.plant_id), "msgpack") == encode(
+            single.model(s.plant_id), "msgpack")
 
 def _deliver(form: str, streams: Sequence[Stream]) -> Fleet:
     """The same 24 samples per plant, delivered in one of several forms."""
