@@ -171,9 +171,10 @@ def hot_paths(rng: np.random.Generator, layout: SampleLayout
     def model_path() -> None:
         layout.spec.check_batch(decode(worker, enc, SampleBatch))
 
-    many = [encode(SampleBatch(seq=list(range(100_000 + i * WORKER_K, 100_000 + (i + 1) * WORKER_K)),
+    many = [encode(SampleBatch(seq=list(range(first, first + WORKER_K)),
                                t=0.01 * np.arange(WORKER_K), y=rng.normal(size=(WORKER_K, 2)),
-                               psi=rng.normal(size=(WORKER_K, 2, 6)))) for i in range(BATCHES)]
+                               psi=rng.normal(size=(WORKER_K, 2, 6))))
+            for first in range(100_000, 100_000 + BATCHES * WORKER_K, WORKER_K)]
 
     def batches_one_by_one() -> None:
         for payload in many:

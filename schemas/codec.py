@@ -120,6 +120,7 @@ import math
 import operator
 import re
 import struct
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final, Literal, NamedTuple, TypeVar, cast
 
@@ -2010,6 +2011,33 @@ class CanonicalBatches(NamedTuple):
 #: Payloads of one size tried as a block's reference before the size is left to the
 #: per-message path (a bad first payload must not send its well-formed peers there).
 _REFERENCE_TRIES: Final = 3
+#: Each thread's buffer for the byte matrix of `_batch_block`, kept between calls up to
+#: _SCRATCH_KEPT bytes (the service's micro-batches are at most `batch_max_bytes`, 4 MiB).
+_SCRATCH: Final = threading.local()
+_SCRATCH_KEPT: Final = 16 * 2**20
+
+
+def _byte_matrix(chosen: Sequence[bytes], size: int) -> npt.NDArray[np.uint8]:
+    """The payloads as the rows of a (len(chosen), size) uint8 matrix, in a buffer this thread
+    reuses.
+
+    Why not ``b"".join``: a micro-batch's 4 MB of payloads in fresh memory every call is ~1,000
+    pages to fault in (and glibc hands them back between calls in a loop like this one: one
+    measured case went from 0.05 to 0.25 µs a sample); written into a buffer kept for the
+    next call, the pages are touched once. The matrix is read, never returned: every array
+    `_batch_block` returns is a copy."""
+    need = len(chosen) * size
+    buffer: bytearray | None = getattr(_SCRATCH, "buffer", None)
+    if buffer is None or len(buffer) < need:
+        buffer = bytearray(need)
+        if need <= _SCRATCH_KEPT:
+            _SCRATCH.buffer = buffer
+    view = memoryview(buffer)
+    at = 0
+    for payload in chosen:
+        view[at : at + size] = payload
+        at += size
+    return np.frombuffer(buffer, np.uint8, need).reshape(len(chosen), size)
 
 
 def decode_canonical_batches(payloads: Sequence[bytes], layout: SampleLayout | PlantSpec
@@ -2065,7 +2093,7 @@ def _batch_block(chosen: Sequence[bytes], rows: IntArray, size: int, layout: Sam
         return None
     at, first, width, K, end, plan = structure
     G = len(chosen)
-    matrix = np.frombuffer(b"".join(chosen), np.uint8).reshape(G, size)
+    matrix = _byte_matrix(chosen, size)
     reference = matrix[index]
     # The fixed bytes: headers before seq, and after it the keys / ext headers around values.
     fixed = [np.arange(at)]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pickle
 import struct
+import threading
 from collections.abc import Callable
 from functools import partial
 from typing import Any, TypeVar
@@ -1209,3 +1210,31 @@ def test_random_batches_and_their_mutations_decode_as_the_positional_parser(
         widths = {0 if x < 128 else 1 if x < 256 else 2 if x < 2**16 else 4 if x < 2**32
                   else 8 for x in seq.tolist()}
         assert result.ok.all() == (widths == marker)  # one seq width: decoded here
+
+
+def test_a_blocks_arrays_are_the_callers_own() -> None:
+    """The byte matrix lives in a buffer reused by the next call (and another thread has its
+    own): what a call returned is unchanged by later calls, in this thread and another."""
+    layout = LAYOUTS["psi (2, 6)"]
+    rng = np.random.default_rng(24)
+
+    def batches(first: int) -> list[bytes]:
+        out = []
+        for i in range(4):
+            _, y, _, psi = columns(layout, 10, rng)
+            out.append(encode(SampleBatch(seq=list(range(first + 10 * i, first + 10 * i + 10)),
+                                          t=np.arange(10.0), y=y, psi=psi)))
+        return out
+
+    a = batches(1000)
+    first = codec.decode_canonical_batches(a, layout).blocks[0]
+    kept = [None if x is None else x.copy() for x in first]
+    other = threading.Thread(target=codec.decode_canonical_batches, args=(batches(2000), layout))
+    other.start()
+    other.join()
+    codec.decode_canonical_batches(batches(3000), layout)
+    for before, now in zip(kept, first, strict=True):
+        assert (before is None) == (now is None)
+        if before is not None:
+            assert before.tobytes() == now.tobytes()
+    block_rows(codec.decode_canonical_batches(a, layout), a, layout)
