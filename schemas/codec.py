@@ -2070,10 +2070,10 @@ def decode_canonical_batches(payloads: Sequence[bytes], layout: SampleLayout | P
         sizes = np.array(lengths, dtype=np.int64)
         groups = [(size, np.flatnonzero(sizes == size)) for size in set(lengths)]
     for size, rows in groups:
-        if size <= 11 or (rows is not None and rows.shape[0] < 2):
+        members = np.arange(count, dtype=np.int64) if rows is None else rows
+        if size <= 11 or members.shape[0] < 2:
             continue  # (not bytes, or alone: the per-message parser is as quick)
-        chosen = payloads if rows is None else _pick(payloads, rows)
-        block = _batch_block(chosen, np.arange(count, dtype=np.int64) if rows is None else rows,
+        block = _batch_block(payloads if rows is None else _pick(payloads, rows), members,
                              size, layout)
         if block is not None:
             ok[block.rows] = True
