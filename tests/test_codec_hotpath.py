@@ -948,20 +948,29 @@ def _value_ranges(payload: bytes, layout: SampleLayout) -> tuple[set[int], set[i
     return set(range(at, end)), values
 
 
+def mutation_columns(layout: SampleLayout, seed: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """t, y, u, Ψ of a 5-sample batch (u / Ψ None where the layout has none to send) whose
+    values stay finite under the byte changes of the mutation tests (their exponents are far
+    from all ones)."""
+    K = 5
+    n, m, p = layout.n, layout.m, layout.p
+    rng = np.random.default_rng(seed)
+    values = rng.choice([0.25, -1.0, 1.5, -3.0], 8 * K * (1 + n + m + n * p))
+    t, rest = values[:K], values[K:]
+    y = rest[: K * n].reshape(K, n)
+    u = rest[K * n : K * (n + m)].reshape(K, m) if m else None
+    psi = None if layout.library else rest[K * (n + m) : K * (n + m + n * p)].reshape(K, n, p)
+    return t, y, u, psi
+
+
 @pytest.mark.parametrize("name", ["psi+u (1, 3)", "lib+u (2, 4)", "lib (1, 2)", "psi (2, 6)"])
 def test_every_byte_of_a_batch_mutated_agrees_with_the_model(name: str) -> None:
     """Each byte changed (three ways) in turn: the verdict, values and errors of the model;
     a change to a fixed byte is never parsed by position, one to a value always is (when
     it leaves the values finite: these stay so)."""
     layout = LAYOUTS[name]
-    K = 5
-    n, m, p = layout.n, layout.m, layout.p
-    rng = np.random.default_rng(14)
-    values = rng.choice([0.25, -1.0, 1.5, -3.0], 8 * K * (1 + n + m + n * p))
-    t, rest = values[:K], values[K:]
-    y = rest[: K * n].reshape(K, n)
-    u = rest[K * n : K * (n + m)].reshape(K, m) if m else None
-    psi = None if layout.library else rest[K * (n + m) : K * (n + m + n * p)].reshape(K, n, p)
+    t, y, u, psi = mutation_columns(layout, seed=14)
     payload = encode(SampleBatch(seq=[126, 127, 128, 300, 70_000], t=t, y=y, u=u, psi=psi))
     seq_bytes, value_bytes = _value_ranges(payload, layout)
     assert isinstance(check_batch_payload(payload, layout), SampleBatch)
@@ -1168,14 +1177,7 @@ def test_every_byte_of_a_batch_mutated_among_its_peers(name: str) -> None:
     size: a fixed byte changed is never decoded here, a value changed (finite) always is, and
     whatever is decoded is what the positional parser gives."""
     layout = LAYOUTS[name]
-    K = 5
-    n, m, p = layout.n, layout.m, layout.p
-    rng = np.random.default_rng(23)
-    values = rng.choice([0.25, -1.0, 1.5, -3.0], 8 * K * (1 + n + m + n * p))
-    t, rest = values[:K], values[K:]
-    y = rest[: K * n].reshape(K, n)
-    u = rest[K * n : K * (n + m)].reshape(K, m) if m else None
-    psi = None if layout.library else rest[K * (n + m) : K * (n + m + n * p)].reshape(K, n, p)
+    t, y, u, psi = mutation_columns(layout, seed=23)
     payload = encode(SampleBatch(seq=[300, 301, 302, 400, 9000], t=t, y=y, u=u, psi=psi))
     peer = encode(SampleBatch(seq=[1000, 1001, 1002, 1003, 1004], t=t, y=y, u=u, psi=psi))
     assert len(peer) == len(payload)
