@@ -1136,10 +1136,11 @@ def _warm_up() -> None:
     """Load the compiled kernels now (from numba's cache; compiling on a first run), so that
     the first sample is not delayed by it and memory figures start from a loaded process.
 
-    Two plants, two rows: numba compiles one version per array layout, and a step's outputs
+    Two rows, then one: numba compiles one version per array layout, and a step's outputs
     are column slices of one array, contiguous only when it has a single row. Warmed up with
     one row, the first real micro-batch compiled the detector loop again, for half a minute
-    on a fresh machine, with the fleet's lock held."""
+    on a fresh machine, with the fleet's lock held; warmed up with two, the first micro-batch
+    of a single sample did (both are common: a burst, then a lone sample)."""
     bank = ObserverBank(1, 1, capacity=2)
     slots = [bank.add(WyNDAObserver(1, 1, 1.0, 1.0, np.eye(1), np.eye(1), np.eye(1), np.eye(1),
                                     np.zeros(1), np.zeros(1))) for _ in range(2)]
@@ -1150,6 +1151,8 @@ def _warm_up() -> None:
     for slot in slots:
         drift.configure(slot, DriftConfig())
     drift.update(bank, step.slots, step, np.zeros(2, dtype=np.int64), np.zeros(2), Y, Psi)
+    one = bank.step_runs_unchecked(rows[:1], Y[:1], Psi[:1], runs[:2])
+    drift.update_unchecked(bank, one.slots, one, np.zeros(1), np.zeros(1), Y[:1], Psi[:1])
     bank.step(slots, Y, Psi)
     bank.get(slots[0]).step(np.zeros(1), np.zeros((1, 1)))
     if PARTS > 1:  # the kernels that split large micro-batches over the cores

@@ -1311,7 +1311,11 @@ class Fleet:
 
         def gather(columns: list[np.ndarray]) -> np.ndarray:
             if len(columns) == 1:  # (one block of decoded messages: no concatenation)
-                return columns[0] if in_order else columns[0][source]
+                only = columns[0]
+                # Only an array of ours as it is: a message decoded alone is read-only (its
+                # bytes'), and a read-only array is another type to the compiled kernels —
+                # one more compilation, seconds long, in the middle of ingest.
+                return only if in_order and only.flags.writeable else only[source]
             if message_order is not None:
                 return np.concatenate([columns[i] for i in message_order])
             return np.concatenate(columns)[source]
