@@ -441,6 +441,20 @@ class _Rows:
     counts: list[int] = field(default_factory=list)
     arrival: list[int] = field(default_factory=list)  # each message's index in the batch
 
+    def add_part(self, messages: list[tuple[Plant, bytes, int]], K: int, seq: np.ndarray,
+                 t: np.ndarray, y: np.ndarray, u: np.ndarray | None, psi: np.ndarray | None
+                 ) -> None:
+        """`messages` (plant, payload, arrival) decoded together, K rows each: one part whose
+        columns hold their rows one message after the other."""
+        self.slots.extend([plant.slot for plant, _, _ in messages])
+        self.counts.extend([K] * len(messages))
+        self.arrival.extend([arrival for _, _, arrival in messages])
+        self.seq.append(seq)
+        self.t.append(t)
+        self.y.append(y)
+        self.u.append(u)
+        self.psi.append(psi)
+
 
 @dataclass(frozen=True, slots=True)
 class _GroupCopy:
@@ -1161,33 +1175,24 @@ class Fleet:
         index = np.flatnonzero(ok)
         result.received += int(index.size)
         if index.size:
-            good = [items[i] for i in index.tolist()]
-            rows.slots.extend(plant.slot for plant, _, _ in good)
-            rows.counts.extend([1] * index.size)
-            rows.arrival.extend(arrival for _, _, arrival in good)
-            rows.seq.append(decoded.seq[index])
-            rows.t.append(decoded.t[index])
-            rows.y.append(decoded.y[index])
-            rows.u.append(None if decoded.u is None else decoded.u[index])
-            rows.psi.append(None if decoded.psi is None else decoded.psi[index])
+            rows.add_part([items[i] for i in index.tolist()], 1, decoded.seq[index],
+                          decoded.t[index], decoded.y[index],
+                          None if decoded.u is None else decoded.u[index],
+                          None if decoded.psi is None else decoded.psi[index])
         rest = np.flatnonzero(~ok)
         if rest.shape[0] >= _VECTOR_MIN:  # SampleBatches, most likely: decoded block by block
             batches = codec.decode_canonical_batches([items[i][1] for i in rest.tolist()],
                                                      layout)
             for block in batches.blocks:
-                good = [items[i] for i in rest[block.rows].tolist()]
                 G, K = block.seq.shape
                 result.received += G * K
-                rows.slots.extend(plant.slot for plant, _, _ in good)
-                rows.counts.extend([K] * G)
-                rows.arrival.extend(arrival for _, _, arrival in good)
-                rows.seq.append(block.seq.reshape(-1))
-                rows.t.append(block.t.reshape(-1))
-                rows.y.append(block.y.reshape(G * K, block.y.shape[2]))
-                rows.u.append(None if block.u is None
-                              else block.u.reshape(G * K, block.u.shape[2]))
-                rows.psi.append(None if block.psi is None
-                                else block.psi.reshape(G * K, *block.psi.shape[2:]))
+                rows.add_part([items[i] for i in rest[block.rows].tolist()], K,
+                              block.seq.reshape(-1), block.t.reshape(-1),
+                              block.y.reshape(G * K, block.y.shape[2]),
+                              None if block.u is None
+                              else block.u.reshape(G * K, block.u.shape[2]),
+                              None if block.psi is None
+                              else block.psi.reshape(G * K, *block.psi.shape[2:]))
             rest = rest[~batches.ok]
         for i in rest.tolist():
             plant, payload, arrival = items[i]
@@ -1204,7 +1209,8 @@ class Fleet:
             return
         n, p = group.n, group.p
         counts = np.asarray(rows.counts, dtype=np.int64)
-        slots = np.repeat(np.asarray(rows.slots, dtype=np.int64), counts)
+        message_slots = np.asarray(rows.slots, dtype=np.int64)  # each message's plant
+        slots = np.repeat(message_slots, counts)
         seq = np.concatenate(rows.seq) if rows.seq else np.empty(0, dtype=np.int64)
         total = seq.shape[0]
 
@@ -1225,7 +1231,6 @@ class Fleet:
             # Each plant's rows in arrival order (messages decoded by different paths are
             # collected out of order; the arrival key, message index · stride + row, restores
             # it).
-            message_slots = np.asarray(rows.slots, dtype=np.int64)
             if bool((message_slots[1:] > message_slots[:-1]).all()):
                 # One message a plant, in slot order (a micro-batch of SampleBatches, as the
                 # devices sent them): sorted already (a lexsort of 33,300 rows is ≈ 2 ms).
@@ -1307,7 +1312,7 @@ class Fleet:
         message_order: list[int] | None = None
         if (more is None and slots.shape[0] == total
                 and len(rows.seq) == len(rows.counts) == runs.shape[0] - 1):
-            message_order = np.argsort(np.asarray(rows.slots, dtype=np.int64)).tolist()
+            message_order = np.argsort(message_slots).tolist()
 
         def gather(columns: list[np.ndarray]) -> np.ndarray:
             if len(columns) == 1:  # (one block of decoded messages: no concatenation)
