@@ -120,11 +120,12 @@ _ENCODE_SHARE_MAX: Final = 0.5
 _ENCODE_IDLE_S: Final = 0.001
 _ENCODE_CREDIT_MAX: Final = 0.001
 _ENCODE_COST_S: Final = 25e-6
-# `_release_freed_memory` (`_Trim`): every _TRIM_EVERY_S, and _TRIM_SOON_S after a queue peak
-# of _TRIM_AFTER_DEPTH messages, once the queue is empty (each trim: ≤ 9 ms measured, with a
+# `_release_freed_memory` (`_Trim`): every _TRIM_EVERY_S once the queue is empty, but not
+# within _TRIM_QUIET_S of the queue holding _TRIM_AFTER_DEPTH messages (each trim: ≤ 9 ms
+# measured, with a
 # full 200,000-message queue)
 _TRIM_EVERY_S: Final = 10.0
-_TRIM_SOON_S: Final = 2.0
+_TRIM_QUIET_S: Final = 5.0
 _TRIM_AFTER_DEPTH: Final = 4096
 SAVE_SOON_S: Final = 0.25  # a registration or reset reaches SQLite within about this long
 _MSGPACK: Final = codec.MSGPACK_ENCODING
@@ -1177,23 +1178,35 @@ _MALLOC_TRIM = _load_malloc_trim() if sys.platform.startswith("linux") else None
 class _Trim:
     """When to hand freed memory back (`_release_freed_memory`).
 
-    Once the queue is empty again: `_TRIM_SOON_S` after the last trim if it has held
-    `_TRIM_AFTER_DEPTH` messages since (a burst is over), else every `_TRIM_EVERY_S`. Never
-    while messages wait, but for an overload: every `_TRIM_EVERY_S` while the queue drops
-    messages (throughput is lost then anyway, and RSS must not ratchet up)."""
+    Once the queue is empty: as soon as it has not held `_TRIM_AFTER_DEPTH` messages for
+    `_TRIM_QUIET_S` if it did since the last trim (a burst, or a run of bursts, is over), else
+    every `_TRIM_EVERY_S` but never within `_TRIM_QUIET_S` of a deep queue. Never while
+    messages wait, but for an overload: every `_TRIM_EVERY_S` while the queue drops messages
+    (throughput is lost then anyway, and RSS must not ratchet up).
+
+    Why wait for a quiet spell: the pages a burst used are the ones the next burst uses
+    again, and handed back in between, each burst faults them in anew in the worker (the
+    payloads' copies out of Zenoh, `_admit`). Measured, 1,000 plants, bursts of 20
+    SampleBatches of 100 each 2–4 s apart: trimmed once each burst's queue was empty (the
+    rule before), ≈ 55,000 page faults a burst and 0.33 s of the worker's ≈ 2 s in those
+    copies; kept, ≈ 0–3,000 faults and ≈ 0.09 s. RSS stays at the burst's level for that
+    long after the last one."""
 
     def __init__(self) -> None:
         self._trimmed, self._peak, self._dropped = -math.inf, 0, 0
+        self._deep_at = -math.inf  # when the queue last held _TRIM_AFTER_DEPTH messages
 
     def due(self, queued: int, dropped: int, now: float) -> bool:
         """`queued`: messages waiting; `dropped`: the queue's drop counter so far."""
         self._peak = max(self._peak, queued)
+        if queued >= _TRIM_AFTER_DEPTH:
+            self._deep_at = now
         since = now - self._trimmed
         if queued:
             due = dropped > self._dropped and since >= _TRIM_EVERY_S
         else:
-            due = since >= _TRIM_EVERY_S or (
-                self._peak >= _TRIM_AFTER_DEPTH and since >= _TRIM_SOON_S)
+            due = now - self._deep_at >= _TRIM_QUIET_S and (
+                self._peak >= _TRIM_AFTER_DEPTH or since >= _TRIM_EVERY_S)
         if due:
             self._trimmed, self._peak, self._dropped = now, 0, dropped
         return due
@@ -1208,9 +1221,10 @@ def _release_freed_memory() -> None:
     every new peak (seen in the soak: +10–20 % over a minute at a load the service sustains).
     Trimming brings it back to what is live; it costs a few ms (see `_TRIM_EVERY_S`).
 
-    Not while messages wait, unless the queue overflows (`_Trim`): the pages given back are
-    the ones the rest of a burst would use again, and on a VM touching a page the host took
-    back can cost ≈ 15 µs (measured here). Trimmed every 2 s in the middle of a burst of
+    Not while messages wait, unless the queue overflows, nor between bursts that follow each
+    other (`_Trim`): the pages given back are the ones the rest of a burst, or the next one,
+    would use again, and on a VM touching a page the host took back can cost ≈ 15 µs
+    (measured here). Trimmed every 2 s in the middle of a burst of
     2·10⁶ samples in SampleBatches of 100 (the rule before it waited for an empty queue),
     the worker met ≈ 45,000 such faults (2.8 per 12.5 kB message) at 1.6–1.75 µs of service
     CPU a sample; untrimmed, none, at 1.1–1.4 µs."""
