@@ -1186,11 +1186,12 @@ class _Trim:
 
     Why wait for a quiet spell: the pages a burst used are the ones the next burst uses
     again, and handed back in between, each burst faults them in anew in the worker (the
-    payloads' copies out of Zenoh, `_admit`). Measured, 1,000 plants, bursts of 20
-    SampleBatches of 100 each 2–4 s apart: trimmed once each burst's queue was empty (the
-    rule before), ≈ 55,000 page faults a burst and 0.33 s of the worker's ≈ 2 s in those
-    copies; kept, ≈ 0–3,000 faults and ≈ 0.09 s. RSS stays at the burst's level for that
-    long after the last one."""
+    payloads' copies out of Zenoh, `_admit`). Measured, 1,000 plants, three bursts of 20
+    SampleBatches of 100 each 2–4 s apart (the worker: ≈ 2 s a burst): trimmed once each
+    burst's queue was empty (the rule before), ≈ 55,000 page faults in each burst after the
+    first and 0.98 s in those copies over the three; kept between bursts, 0–3,000 faults
+    after the first and 0.51 s, most of it the first burst's (its pages are new either way).
+    RSS stays at the bursts' level for `_TRIM_QUIET_S` after the last one."""
 
     def __init__(self) -> None:
         self._trimmed, self._peak, self._dropped = -math.inf, 0, 0
