@@ -122,8 +122,7 @@ _ENCODE_CREDIT_MAX: Final = 0.001
 _ENCODE_COST_S: Final = 25e-6
 # `_release_freed_memory` (`_Trim`): every _TRIM_EVERY_S once the queue is empty, but not
 # within _TRIM_QUIET_S of the queue holding _TRIM_AFTER_DEPTH messages (each trim: ≤ 9 ms
-# measured, with a
-# full 200,000-message queue)
+# measured, with a full 200,000-message queue)
 _TRIM_EVERY_S: Final = 10.0
 _TRIM_QUIET_S: Final = 5.0
 _TRIM_AFTER_DEPTH: Final = 4096
@@ -1194,22 +1193,21 @@ class _Trim:
     RSS stays at the bursts' level for `_TRIM_QUIET_S` after the last one."""
 
     def __init__(self) -> None:
-        self._trimmed, self._peak, self._dropped = -math.inf, 0, 0
+        self._trimmed, self._dropped = -math.inf, 0
         self._deep_at = -math.inf  # when the queue last held _TRIM_AFTER_DEPTH messages
 
     def due(self, queued: int, dropped: int, now: float) -> bool:
         """`queued`: messages waiting; `dropped`: the queue's drop counter so far."""
-        self._peak = max(self._peak, queued)
         if queued >= _TRIM_AFTER_DEPTH:
             self._deep_at = now
         since = now - self._trimmed
         if queued:
             due = dropped > self._dropped and since >= _TRIM_EVERY_S
-        else:
+        else:  # (a burst since the last trim, or the now-and-then interval, once it is quiet)
             due = now - self._deep_at >= _TRIM_QUIET_S and (
-                self._peak >= _TRIM_AFTER_DEPTH or since >= _TRIM_EVERY_S)
+                self._deep_at > self._trimmed or since >= _TRIM_EVERY_S)
         if due:
-            self._trimmed, self._peak, self._dropped = now, 0, dropped
+            self._trimmed, self._dropped = now, dropped
         return due
 
 
