@@ -408,6 +408,81 @@ class Latency:
     rejected: int
     gaps: int
     settled: bool
+    cpu: dict[str, ThreadCPU] = field(default_factory=dict)  # per process, during the phase
+
+
+@dataclass(frozen=True)
+class ThreadCPU:
+    """CPU a process used over a span, in cores (CPU seconds per second): its Python threads
+    (the interpreter's and numba's: Linux names them after the program) and its other threads
+    (Zenoh's runtime: ``rx-0``, ``tx-0``, …)."""
+
+    python: float
+    other: float
+
+    @property
+    def total(self) -> float:
+        return self.python + self.other
+
+
+def _cpu_ticks(pid: int) -> tuple[int, int] | None:
+    """(Python threads', other threads') user + system clock ticks of process `pid` so far,
+    from /proc (None where there is none, or once it has exited). The process's own total
+    counts the threads that have ended too; the other threads are its live ones with names of
+    their own, so an ended one of those counts as a Python thread."""
+    def ticks(stat: str) -> int:
+        fields = stat[stat.rindex(")") + 2:].split()
+        return int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+
+    try:
+        total = ticks(Path(f"/proc/{pid}/stat").read_text())
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    other = 0
+    for task in tasks:
+        try:
+            stat = Path(f"/proc/{pid}/task/{task}/stat").read_text()
+        except OSError:  # a thread that ended meanwhile
+            continue
+        if not stat[stat.index("(") + 1:stat.rindex(")")].startswith("python"):
+            other += ticks(stat)
+    return total - other, other
+
+
+class CPUWatch:
+    """What each of some processes used between `start` and `stop` (`ThreadCPU` by name)."""
+
+    def __init__(self, pids: dict[str, int]) -> None:
+        self._pids = pids
+        self._tick = float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0
+        self._start: dict[str, tuple[int, int] | None] = {}
+        self._began = 0.0
+
+    def start(self) -> None:
+        self._start = {name: _cpu_ticks(pid) for name, pid in self._pids.items()}
+        self._began = time.monotonic()
+
+    def stop(self) -> dict[str, ThreadCPU]:
+        span = max(time.monotonic() - self._began, 1e-9) * self._tick
+        used: dict[str, ThreadCPU] = {}
+        for name, pid in self._pids.items():
+            before, after = self._start.get(name), _cpu_ticks(pid)
+            if before is not None and after is not None:
+                used[name] = ThreadCPU(python=(after[0] - before[0]) / span,
+                                       other=(after[1] - before[1]) / span)
+        return used
+
+
+def describe_cpu(cpu: dict[str, ThreadCPU]) -> str:
+    """The CPU line of a latency phase: cores per process, and of how many."""
+    if not cpu:
+        return ""
+    parts = [f"{name} {use.total:.2f} (Python threads {use.python:.2f}, others "
+             f"{use.other:.2f})" for name, use in cpu.items()]
+    total = sum(use.total for use in cpu.values())
+    return (f"\n  CPU during the phase, cores: {'; '.join(parts)}; together {total:.2f} of "
+            f"{os.cpu_count()}")
 
 
 def stagger(svc: ServiceProcess, pub: Child, seq: np.ndarray, timeout: float) -> bool:
@@ -426,13 +501,14 @@ def stagger(svc: ServiceProcess, pub: Child, seq: np.ndarray, timeout: float) ->
 
 
 def paced_phase(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float,
-                applied: Callable[[int], object] | None = None) -> tuple[dict[str, Any],
-                                                                         dict[str, Any]]:
+                applied: Callable[[int], object] | None = None,
+                watch: CPUWatch | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Single Samples at `rate`/s for `seconds` (at least 1,000) round-robin over plants
     0 .. len(seq)-1 with ``t = time.time()`` at send, and what the ParamUpdate subscriber
     `params` measured (receipt - update.t): (the publisher's report, the subscriber's).
     `applied(sent)` waits until the receiver has taken all of them (else a fixed 1 s).
-    Advances `seq` in place."""
+    Advances `seq` in place. `watch` is started at the publisher's go and stopped when it is
+    done; what it measured is the report's ``cpu``."""
     P = seq.shape[0]
     total = max(1_000, int(rate * seconds))
     seconds = total / rate
@@ -442,8 +518,12 @@ def paced_phase(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds
              limit_s=2 * seconds + 10)
     pub.wait("prepared", 30.0)
     since = time.time()
+    if watch is not None:
+        watch.start()
     pub.send(cmd="go")
     paced = pub.wait("done", 2 * seconds + 40)
+    if watch is not None:
+        paced["cpu"] = watch.stop()
     sent = int(paced["n"])
     seq += sent // P
     seq[: sent % P] += 1
@@ -467,7 +547,9 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
         svc.wait_applied(before.samples_applied + sent, timeout)
         settled = svc.settle(timeout)
 
-    paced, summary = paced_phase(pub, params, seq, rate, seconds, applied)
+    watch = CPUWatch({"service": svc.proc.pid, "devices": pub.proc.pid,
+                      "ParamUpdate subscriber": params.proc.pid})
+    paced, summary = paced_phase(pub, params, seq, rate, seconds, applied, watch)
     after = svc.stats()
     return _latency(rate, paced, summary,
                     published=after.params_published - before.params_published,
@@ -476,11 +558,14 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
                     gaps=after.gaps - before.gaps, settled=settled)
 
 
-def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float
-              ) -> Latency:
-    """The same paced phase through the raw relay (`_service_roles.raw_relay`): the floor of
-    the service's latency on this machine at this rate."""
-    paced, summary = paced_phase(pub, params, seq, rate, seconds)
+def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float,
+              relay: Child | None = None) -> Latency:
+    """The same paced phase through the raw relay (`_service_roles.raw_relay`, the process
+    `relay`): the floor of the service's latency on this machine at this rate."""
+    pids = {"devices": pub.proc.pid, "ParamUpdate subscriber": params.proc.pid}
+    if relay is not None:
+        pids = {"relay": relay.proc.pid, **pids}
+    paced, summary = paced_phase(pub, params, seq, rate, seconds, watch=CPUWatch(pids))
     return _latency(rate, paced, summary, published=int(summary["count"]), dropped=0,
                     rejected=0, gaps=0, settled=True)
 
@@ -491,7 +576,8 @@ def _latency(rate: float, paced: dict[str, Any], summary: dict[str, Any], *, pub
     return Latency(asked=rate, sent_rate=float(paced["rate"]),
                    seconds=float(paced["last"]) - float(paced["first"]),
                    backlog=int(paced["max_backlog"]), summary=summary, published=published,
-                   dropped=dropped, rejected=rejected, gaps=gaps, settled=settled)
+                   dropped=dropped, rejected=rejected, gaps=gaps, settled=settled,
+                   cpu=paced.get("cpu", {}))
 
 
 def describe_latency(label: str, lat: Latency) -> str:
@@ -507,7 +593,7 @@ def describe_latency(label: str, lat: Latency) -> str:
             f"{'' if lat.settled else ', the service did not settle'}")
     if "worst_by_half_s" in s:
         line += f"\n  worst latency per 0.5 s of the phase, ms: {s['worst_by_half_s']}"
-    return line
+    return line + describe_cpu(lat.cpu)
 
 
 def log_findings(path: Path) -> list[str]:

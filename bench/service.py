@@ -54,13 +54,16 @@ What is measured, per device mode:
    service. Before the first phase, plant i gets i % 10 untimed
    extra samples, so that the plants' publish schedules are staggered as in a fleet whose
    devices did not all start together (otherwise every plant's 10th sample falls in the same
-   round and all ParamUpdates come in one burst).
+   round and all ParamUpdates come in one burst). Each phase also reports the CPU that the
+   service, the devices and the subscriber used while the publisher paced (cores, from
+   /proc: the service's Python threads apart from Zenoh's), since all of them share this
+   machine's cores: the typical phase's figures are a row of the table.
 4'. Latency floor (declared publishers, after the service has stopped): the same publisher
    program, pacing and ParamUpdate subscriber through a raw zenoh-python relay (role
    ``raw-relay``: a router whose wildcard subscriber feeds a FIFO channel, a worker thread that
    answers every 10th sample of a plant with a ParamUpdate carrying that sample's t, put from
    a client session on the router, as the service does) at the rate of the service's phases,
-   as many phases, the median likewise.
+   as many phases, the median likewise (with the relay's CPU and the devices').
    No target: it shows how much of the latency is Zenoh, a Python thread and the machine at
    that moment, and how much is the service.
 
@@ -136,6 +139,7 @@ from _service_procs import (
     Latency,
     Report,
     ServiceProcess,
+    describe_cpu,
     describe_latency,
     endpoint,
     ingest,
@@ -226,6 +230,8 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
         if floor:
             report.row("  raw Zenoh relay, same devices and rate (the floor)",
                        floor["raw Zenoh relay"], json=False)
+        if lat.cpu:  # the machine's share: how close to saturation that phase ran
+            report.row("  CPU during that phase, cores", _cpu_figures(lat), json=False)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
 
@@ -243,6 +249,13 @@ def _latency_figures(lat: Latency, phases: list[Latency]) -> str:
     each = [f"{p.summary['p99']:.2f}" for p in phases if "p99" in p.summary]
     spread_ = f" (phases {', '.join(each)})" if len(each) > 1 else ""
     return f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms{spread_}, max {s['max']:.1f} ms"
+
+
+def _cpu_figures(lat: Latency) -> str:
+    """A phase's CPU use per process, for the table (`describe_cpu` has the thread split)."""
+    parts = [f"{name} {use.total:.2f}" for name, use in lat.cpu.items()]
+    total = sum(use.total for use in lat.cpu.values())
+    return f"{', '.join(parts)}; together {total:.2f} of {os.cpu_count()}"
 
 
 def _phase_label(name: str, phase: int, phases: int) -> str:
@@ -358,15 +371,16 @@ class Bench:
         params.wait("ready", 60.0)
         seq = self.next_seq.copy()
         for phase in range(len(mode.latency)):
-            lat = relay_run(pub, params, seq, mode.latency[0].asked, self.args.latency_s)
+            lat = relay_run(pub, params, seq, mode.latency[0].asked, self.args.latency_s,
+                            relay)
             mode.relay.append(lat)
             s = lat.summary
             figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
                        f"max {s['max']:.1f} ms; ") if "p99" in s else ""
             label = _phase_label(mode.name, phase, len(mode.latency))
             print(f"latency, raw Zenoh relay ({label}): {figures}paced "
-                  f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates",
-                  flush=True)
+                  f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates"
+                  f"{describe_cpu(lat.cpu)}", flush=True)
         for child in (params, pub, relay):
             child.stop()
 

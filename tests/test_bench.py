@@ -166,3 +166,57 @@ def test_routing_benchmark_measures_both_key_layouts() -> None:
         assert previous > 0.0
         assert current > 0.0
         assert ratio == pytest.approx(current / previous, abs=0.01)
+
+
+def _burn(cpu_s: float) -> None:
+    """Spend `cpu_s` of this thread's CPU time, however long that takes."""
+    import time
+
+    spent = time.thread_time()
+    while time.thread_time() - spent < cpu_s:
+        pass
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc")
+def test_cpu_watch_tells_python_threads_from_the_others() -> None:
+    """The latency phases' CPU figures: a thread named after the program counts as a Python
+    thread's CPU, a thread with a name of its own (Zenoh's rx-0, tx-0, …) as another's."""
+    import ctypes
+    import ctypes.util
+    import threading
+    import time
+
+    from _service_procs import CPUWatch, _cpu_ticks
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+
+    burnt, measured = threading.Event(), threading.Event()
+
+    def other() -> None:
+        libc.prctl(15, b"rx-test")  # PR_SET_NAME: the name /proc shows for this thread
+        _burn(0.3)
+        burnt.set()
+        measured.wait(60.0)  # alive until read: an ended thread counts as a Python one
+
+    tick = os.sysconf("SC_CLK_TCK")
+    before = _cpu_ticks(os.getpid())
+    watch = CPUWatch({"this": os.getpid()})
+    watch.start()
+    began = time.monotonic()
+    _burn(0.3)
+    thread = threading.Thread(target=other)
+    thread.start()
+    assert burnt.wait(60.0)
+    used = watch.stop()["this"]
+    wall = time.monotonic() - began
+    after = _cpu_ticks(os.getpid())
+    measured.set()
+    thread.join()
+    assert before is not None
+    assert after is not None
+    assert after[0] - before[0] >= 0.25 * tick  # the 0.3 s burnt here, at the ticks' grain
+    assert after[1] - before[1] >= 0.25 * tick  # and the other thread's
+    assert used.python * wall >= 0.25  # the same, as cores over the span
+    assert used.other * wall >= 0.25
+    assert used.total <= (os.cpu_count() or 1) + 0.1
+    assert _cpu_ticks(2**22 + 12345) is None  # no such process
