@@ -231,7 +231,11 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
             report.row("  raw Zenoh relay, same devices and rate (the floor)",
                        floor["raw Zenoh relay"], json=False)
         if lat.cpu:  # the machine's share: how close to saturation that phase ran
-            report.row("  CPU during that phase, cores", _cpu_figures(lat), json=False)
+            figure = "  CPU during that latency phase, cores"
+            cpu = _cpu_figures(lat)
+            relay_cpu = {} if relay is None or not relay.cpu else {
+                "raw Zenoh relay": _cpu_figures(relay)}
+            report.row(figure, cpu, figure=figure.strip(), wynda=cpu, peers=relay_cpu)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
 
