@@ -474,15 +474,21 @@ class CPUWatch:
         return used
 
 
-def describe_cpu(cpu: dict[str, ThreadCPU]) -> str:
-    """The CPU line of a latency phase: cores per process, and of how many."""
-    if not cpu:
-        return ""
-    parts = [f"{name} {use.total:.2f} (Python threads {use.python:.2f}, others "
-             f"{use.other:.2f})" for name, use in cpu.items()]
+def cpu_figures(cpu: dict[str, ThreadCPU], threads: bool = False) -> str:
+    """Cores per process (`threads`: with its Python threads' and others' shares), and all
+    of them together out of the machine's."""
+    if threads:
+        parts = [f"{name} {use.total:.2f} (Python threads {use.python:.2f}, others "
+                 f"{use.other:.2f})" for name, use in cpu.items()]
+    else:
+        parts = [f"{name} {use.total:.2f}" for name, use in cpu.items()]
     total = sum(use.total for use in cpu.values())
-    return (f"\n  CPU during the phase, cores: {'; '.join(parts)}; together {total:.2f} of "
-            f"{os.cpu_count()}")
+    return f"{('; ' if threads else ', ').join(parts)}; together {total:.2f} of {os.cpu_count()}"
+
+
+def describe_cpu(cpu: dict[str, ThreadCPU]) -> str:
+    """The CPU line of a latency phase (nothing when it was not measured)."""
+    return f"\n  CPU during the phase, cores: {cpu_figures(cpu, threads=True)}" if cpu else ""
 
 
 def stagger(svc: ServiceProcess, pub: Child, seq: np.ndarray, timeout: float) -> bool:
@@ -558,14 +564,13 @@ def latency_run(svc: ServiceProcess, pub: Child, params: Child, seq: np.ndarray,
                     gaps=after.gaps - before.gaps, settled=settled)
 
 
-def relay_run(pub: Child, params: Child, seq: np.ndarray, rate: float, seconds: float,
-              relay: Child | None = None) -> Latency:
+def relay_run(relay: Child, pub: Child, params: Child, seq: np.ndarray, rate: float,
+              seconds: float) -> Latency:
     """The same paced phase through the raw relay (`_service_roles.raw_relay`, the process
     `relay`): the floor of the service's latency on this machine at this rate."""
-    pids = {"devices": pub.proc.pid, "ParamUpdate subscriber": params.proc.pid}
-    if relay is not None:
-        pids = {"relay": relay.proc.pid, **pids}
-    paced, summary = paced_phase(pub, params, seq, rate, seconds, watch=CPUWatch(pids))
+    watch = CPUWatch({"relay": relay.proc.pid, "devices": pub.proc.pid,
+                      "ParamUpdate subscriber": params.proc.pid})
+    paced, summary = paced_phase(pub, params, seq, rate, seconds, watch=watch)
     return _latency(rate, paced, summary, published=int(summary["count"]), dropped=0,
                     rejected=0, gaps=0, settled=True)
 

@@ -139,6 +139,7 @@ from _service_procs import (
     Latency,
     Report,
     ServiceProcess,
+    cpu_figures,
     describe_cpu,
     describe_latency,
     endpoint,
@@ -232,9 +233,9 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                        floor["raw Zenoh relay"], json=False)
         if lat.cpu:  # the machine's share: how close to saturation that phase ran
             figure = "  CPU during that latency phase, cores"
-            cpu = _cpu_figures(lat)
+            cpu = cpu_figures(lat.cpu)
             relay_cpu = {} if relay is None or not relay.cpu else {
-                "raw Zenoh relay": _cpu_figures(relay)}
+                "raw Zenoh relay": cpu_figures(relay.cpu)}
             report.row(figure, cpu, figure=figure.strip(), wynda=cpu, peers=relay_cpu)
     else:
         report.row("ParamUpdate latency", "no ParamUpdate received", "p99 <= 10 ms", False)
@@ -253,13 +254,6 @@ def _latency_figures(lat: Latency, phases: list[Latency]) -> str:
     each = [f"{p.summary['p99']:.2f}" for p in phases if "p99" in p.summary]
     spread_ = f" (phases {', '.join(each)})" if len(each) > 1 else ""
     return f"p50 {s['p50']:.2f} ms, p99 {s['p99']:.2f} ms{spread_}, max {s['max']:.1f} ms"
-
-
-def _cpu_figures(lat: Latency) -> str:
-    """A phase's CPU use per process, for the table (`describe_cpu` has the thread split)."""
-    parts = [f"{name} {use.total:.2f}" for name, use in lat.cpu.items()]
-    total = sum(use.total for use in lat.cpu.values())
-    return f"{', '.join(parts)}; together {total:.2f} of {os.cpu_count()}"
 
 
 def _phase_label(name: str, phase: int, phases: int) -> str:
@@ -375,8 +369,8 @@ class Bench:
         params.wait("ready", 60.0)
         seq = self.next_seq.copy()
         for phase in range(len(mode.latency)):
-            lat = relay_run(pub, params, seq, mode.latency[0].asked, self.args.latency_s,
-                            relay)
+            lat = relay_run(relay, pub, params, seq, mode.latency[0].asked,
+                            self.args.latency_s)
             mode.relay.append(lat)
             s = lat.summary
             figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "

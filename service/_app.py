@@ -1224,7 +1224,8 @@ def _release_freed_memory() -> None:
     other (`_Trim`): the pages given back are the ones the rest of a burst, or the next one,
     would use again, and on a VM touching a page the host took back can cost ≈ 15 µs
     (measured here). Trimmed every 2 s in the middle of a burst of
-    2·10⁶ samples in SampleBatches of 100 (the rule before it waited for an empty queue),
+    2·10⁶ samples in SampleBatches of 100 (an older rule, before trims waited for an empty
+    queue),
     the worker met ≈ 45,000 such faults (2.8 per 12.5 kB message) at 1.6–1.75 µs of service
     CPU a sample; untrimmed, none, at 1.1–1.4 µs."""
     if _MALLOC_TRIM is not None:
