@@ -73,6 +73,7 @@ from schemas.codec import Format
 from schemas.errors import InvalidArgumentError, SchemaError
 from schemas.keys import PlantTopic
 from schemas.messages import ControlReply, ErrorReport, Message, PlantSpec, ServiceStats
+from service import _singles as singles
 from service._errors import ServiceError, StoreError
 from service._fleet import (
     Checkpoint,
@@ -1155,6 +1156,7 @@ def _warm_up() -> None:
     drift.update_unchecked(bank, one.slots, one, np.zeros(1), np.zeros(1), Y[:1], Psi[:1])
     bank.step(slots, Y, Psi)
     bank.get(slots[0]).step(np.zeros(1), np.zeros((1, 1)))
+    singles.warm_up(bank, drift, slots[0])  # the micro-batches of single samples
     if PARTS > 1:  # the kernels that split large micro-batches over the cores
         one_part = np.array([0, 2], dtype=np.int64)
         step = bank.step_runs_unchecked(rows, Y, Psi, runs, one_part)

@@ -69,6 +69,7 @@ from schemas.messages import (
     PlantSpec,
     TermChange,
 )
+from service._singles import NOT_THIS_PATH, step_singles
 from service._store import EncodedRecords, EncodedRow, PlantRecord, Store, pack_columns
 from service.engine import (
     DriftBank,
@@ -81,6 +82,8 @@ from service.engine import (
     WyNDAObserver,
 )
 from service.engine._bank import run_bounds
+from service.engine._kernel import STATUS_OK
+from service.engine._observer import status_error
 from service.engine._parallel import PARALLEL_MIN_ROWS, PARTS
 
 __all__ = ["Checkpoint", "Fleet", "FleetFullError", "IngestResult", "Outgoing",
@@ -574,6 +577,14 @@ class Checkpoint:
             for i, row in zip(members, made.rows, strict=True):
                 rows[i] = row
         return EncodedRecords([row for row in rows if row is not None])
+
+
+def _plain(array: np.ndarray) -> np.ndarray:
+    """`array` if it is C-contiguous and writeable, else a copy that is: the compiled path
+    takes one array type (a read-only array, say a message decoded alone, is another type to
+    numba: another compilation, seconds long, in the middle of ingest)."""
+    flags = array.flags
+    return array if flags.c_contiguous and flags.writeable else np.array(array)
 
 
 def _last_of_each(rows: np.ndarray, row_slots: np.ndarray, one_each: bool) -> np.ndarray:
@@ -1207,6 +1218,8 @@ class Fleet:
         if none of their samples is in `rows`; `everything`: give up every hole they hold."""
         if not rows.slots and not expiring:
             return
+        if not expiring and self._apply_singles(group, rows, result, now):
+            return
         n, p = group.n, group.p
         counts = np.asarray(rows.counts, dtype=np.int64)
         message_slots = np.asarray(rows.slots, dtype=np.int64)  # each message's plant
@@ -1334,15 +1347,8 @@ class Fleet:
         # (every array built here, in the checked forms: the bank's checks are skipped)
         step = group.bank.step_runs_unchecked(slots, Y, Psi, runs, parts)
         for row, error in step.row_errors.items():
-            plant = group.plants[int(slots[row])]
-            result.rejected += 1
-            code: ErrorCode = "numerical" if isinstance(error, NumericalError) else "not_finite"
-            self._reject(plant, plant.plant_id, ErrorReport(
-                code=code, plant_id=plant.plant_id, message=str(error)[:4000],
-                seq=int(seq[row]), field=getattr(error, "argument", None),
-                expected=getattr(error, "expected", None),
-                received=(getattr(error, "received", None) or "")[:4000] or None,
-            ), now, result.out)
+            self._refused_step(group.plants[int(slots[row])], error, int(seq[row]), result,
+                               now)
         ok_rows = np.flatnonzero(step.ok)
         done = slots[ok_rows]
         # The last applied row of each plant carries what to publish and remember.
@@ -1365,6 +1371,77 @@ class Fleet:
                 group.bank, slots, step, seq.astype(np.float64), t, Y, Psi,
                 None if parts is None else runs[parts]):
             self._alert(group.plants[event.slot], event, result.out)
+
+    def _refused_step(self, plant: Plant, error: InvalidArgumentError | NumericalError,
+                      seq: int, result: IngestResult, now: float) -> None:
+        """A sample the kernel refused (its plant unchanged): counted and reported."""
+        result.rejected += 1
+        code: ErrorCode = "numerical" if isinstance(error, NumericalError) else "not_finite"
+        self._reject(plant, plant.plant_id, ErrorReport(
+            code=code, plant_id=plant.plant_id, message=str(error)[:4000], seq=seq,
+            field=getattr(error, "argument", None), expected=getattr(error, "expected", None),
+            received=(getattr(error, "received", None) or "")[:4000] or None,
+        ), now, result.out)
+
+    def _apply_singles(self, group: _Group, rows: _Rows, result: IngestResult,
+                       now: float) -> bool:
+        """`_apply` of a micro-batch of single samples, at most one per plant, each its
+        plant's next seq, in one compiled call (`service._singles`: the same rules, one call
+        instead of ≈ 100 small numpy ones). False, with nothing changed, for any other
+        micro-batch: the general path of `_apply` is then the one to take."""
+        K = len(rows.slots)
+        if K >= PARALLEL_MIN_ROWS or group.holding or sum(
+                part.shape[0] for part in rows.seq) != K:
+            return False
+        n, p = group.n, group.p
+
+        def whole(columns: list[np.ndarray]) -> np.ndarray:  # each row is a message
+            return _plain(columns[0] if len(columns) == 1 else np.concatenate(columns))
+
+        slots = np.asarray(rows.slots, dtype=np.int64)
+        seq, t, Y = whole(rows.seq), whole(rows.t), whole(rows.y).reshape(K, n)
+        U = self._inputs(rows, whole)
+        Psi, psi_known = self._device_psi(rows, n, p, K, whole)
+        self._library_psi(group, slots, Y, U, Psi, psi_known)
+        Psi = _plain(Psi)
+        bank, drift = group.bank, group.drift
+        arrays = bank.kernel_arrays()
+        drift_states, drift_configs = drift.kernel_arrays()
+        order = np.empty(K, dtype=np.int64)
+        outs = np.empty((K, arrays.stream_columns.shape[0]))
+        status = np.empty(K, dtype=np.int64)
+        publish = np.empty(K, dtype=np.int64)
+        events = np.empty(K, dtype=np.int64)
+        stats = np.empty(K)
+        scores = np.empty((K, p))
+        count = step_singles(
+            n, p, slots, seq, t, Y, Psi, group.last_seq, group.awaiting_x0, group.lost,
+            group.applied, group.every, group.min_interval, group.last_publish, group.x_hat,
+            group.posterior, group.theta, group.theta_std, group.innovation, group.nis,
+            group.t, group.dirty, arrays.offsets, arrays.states, arrays.configs,
+            arrays.stream_columns, arrays.scratch, arrays.stream_starts, drift_states,
+            drift_configs, float(now), order, outs, status, publish, events, stats, scores)
+        if count == NOT_THIS_PATH:
+            return False
+        row_slots, seq, t = slots[order], seq[order], t[order]
+        ok = status == STATUS_OK
+        if not ok.all():
+            for i in np.flatnonzero(~ok).tolist():
+                r = int(order[i])
+                error = status_error(int(status[i]), Y[r], Psi[r], f"Y[{i}]", f"Psi[{i}]")
+                self._refused_step(group.plants[int(row_slots[i])], error, int(seq[i]),
+                                   result, now)
+        result.applied += int(np.count_nonzero(ok))
+        if count:
+            due = publish[:count]
+            self._emit_updates(group, row_slots[due], seq[due], t[due],
+                               bank.stream_views(outs[due]), result.out)
+        if events.any():
+            step = bank.stream_views(outs)
+            for event in drift.report(bank, row_slots, events, scores, ok, step["theta_hat"],
+                                      step["x_hat"], seq.astype(np.float64), t, Y[order]):
+                self._alert(group.plants[event.slot], event, result.out)
+        return True
 
     def _alert(self, plant: Plant, event: DriftEvent, out: Outgoing) -> None:
         """A detector event as the DriftAlert to publish and keep (PROTOCOL.md DriftAlert)."""
@@ -1765,12 +1842,21 @@ class Fleet:
         if rows.size == 0:
             return
         group.last_publish[slots[rows]] = now
-        plants = [group.plants[slot] for slot in slots[rows].tolist()]
+        self._emit_updates(group, slots[rows], seq[rows], t[rows], {
+            name: getattr(step, name)[rows]
+            for name in ("theta_hat", "theta_std", "x_hat", "innovation", "nis")}, out)
+
+    @staticmethod
+    def _emit_updates(group: _Group, slots: np.ndarray, seq: np.ndarray, t: np.ndarray,
+                      step: dict[str, np.ndarray], out: Outgoing) -> None:
+        """The ParamUpdates of these rows (plant `slots[i]`, sample `seq[i]` at `t[i]`, the
+        step's outputs `step[name][i]`), each in its plant's format, into `out`."""
+        plants = [group.plants[slot] for slot in slots.tolist()]
         ids = [plant.plant_id for plant in plants]
         epochs = [plant.epoch for plant in plants]
         payloads = codec.encode_param_updates(
-            ids, epochs, seq[rows], t[rows], step.theta_hat[rows], step.theta_std[rows],
-            step.x_hat[rows], step.innovation[rows], step.nis[rows])
+            ids, epochs, seq, t, step["theta_hat"], step["theta_std"], step["x_hat"],
+            step["innovation"], step["nis"])
         for plant, payload in zip(plants, payloads, strict=True):
             if plant.format == "msgpack":
                 out.params.append((plant.plant_id, "msgpack", payload))

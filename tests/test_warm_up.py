@@ -21,11 +21,13 @@ _SCRIPT = """
 import json, sys
 sys.path.insert(0, "tests")
 from service._app import _warm_up
+from service import _singles
 from service.engine import _drift, _kernel
 from test_fleet import device_stream, fleet_with, psi_spec
 kernels = {"step_bank": _kernel.step_bank, "step_bank_runs": _kernel.step_bank_runs,
            "step_bank_runs_parts": _kernel.step_bank_runs_parts, "step_one": _kernel.step_one,
-           "update_rows": _drift._update_rows, "update_parts": _drift._update_parts}
+           "update_rows": _drift._update_rows, "update_parts": _drift._update_parts,
+           "step_singles": _singles.step_singles}
 def versions():
     return {name: sorted(map(str, k.signatures)) for name, k in kernels.items()}
 _warm_up()
@@ -51,4 +53,5 @@ def test_a_real_ingest_needs_no_kernel_version_the_warm_up_did_not_load() -> Non
     assert result["applied"] == 50 * 60 + 1 + 4 + 3 + 50 * 5
     for name, used in result["used"].items():
         assert used == result["warm"][name], f"{name}: loaded again by the real ingest"
-    assert all(result["warm"][name] for name in ("step_bank_runs", "update_rows"))
+    assert all(result["warm"][name] for name in ("step_bank_runs", "update_rows",
+                                                 "step_singles"))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -42,7 +42,7 @@ from service.engine._observer import (
 )
 from service.engine._reference import step_plain
 
-__all__ = ["BankStepResult", "ObserverBank", "StreamStepResult", "run_bounds"]
+__all__ = ["BankStepResult", "KernelArrays", "ObserverBank", "StreamStepResult", "run_bounds"]
 
 
 def run_bounds(slots: np.ndarray) -> np.ndarray:
@@ -65,6 +65,19 @@ def _blocks(fields: tuple[tuple[str, int, tuple[int, ...]], ...]) -> _Blocks:
 def _views(outs: np.ndarray, blocks: _Blocks) -> dict[str, np.ndarray]:
     m = outs.shape[0]
     return {name: outs[:, start:stop].reshape((m, *shape)) for name, start, stop, shape in blocks}
+
+
+class KernelArrays(NamedTuple):
+    """What `ObserverBank.kernel_arrays` returns: the per-shape offsets into a state row, the
+    (capacity, ·) states and configs, the stream output columns, the kernel's scratch size,
+    and where each `_layout.STREAM_FIELDS` block starts in a stream output row."""
+
+    offsets: np.ndarray
+    states: np.ndarray
+    configs: np.ndarray
+    stream_columns: np.ndarray
+    scratch: int
+    stream_starts: np.ndarray
 
 
 @dataclass(slots=True)
@@ -377,6 +390,18 @@ class ObserverBank:
         views = _views(outs, self._stream_blocks)
         return StreamStepResult(slots=slots, ok=ok, errors=errors, row_errors=row_errors,
                                 **views)
+
+    def kernel_arrays(self) -> KernelArrays:
+        """The bank's arrays as the compiled kernels take them, for a compiled caller that
+        steps the bank itself (`service._singles`). Valid until the bank grows (`add`)."""
+        return KernelArrays(self._offsets, self._states, self._configs, self._stream_columns,
+                            self._scratch, np.array([start for _, start, _, _
+                                                     in self._stream_blocks], dtype=np.int64))
+
+    def stream_views(self, outs: np.ndarray) -> dict[str, np.ndarray]:
+        """Stream output rows (`kernel_arrays().stream_columns` of the kernel's) as the
+        `StreamStepResult` fields: views, by name."""
+        return _views(outs, self._stream_blocks)
 
     def _step_runs(self, slots: np.ndarray, Y: np.ndarray, Psi: np.ndarray, runs: np.ndarray,
                    parts: np.ndarray | None, columns: np.ndarray

@@ -720,24 +720,40 @@ class DriftBank:
             _update_parts(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
                           step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
                           events, stats, scores, parts)
-        out: list[DriftEvent] = []
         if not events.any():  # the common case: nothing to report or undo
-            return out
+            return []
+        return self.report(bank, slot_arr, events, scores, ok, step.theta_hat, step.x_hat,
+                           seq_arr, t_arr, Y_arr)
+
+    def kernel_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The detectors' (capacity, ·) states and configs as `_update_rows` takes them, for
+        a compiled caller that runs it itself (`service._singles`). Valid until `fit`."""
+        return self._states, self._cfgs
+
+    def report(self, bank: ObserverBank, slots: np.ndarray, events: np.ndarray,
+               scores: np.ndarray, ok: np.ndarray, theta_hat: np.ndarray, x_hat: np.ndarray,
+               seq: np.ndarray, t: np.ndarray, Y: np.ndarray) -> list[DriftEvent]:
+        """The events that `_update_rows` flagged (`events`, `scores`: its outputs over the
+        rows of `slots`, with the step's `ok`, `theta_hat`, `x_hat` and the rows' `seq`
+        float64, `t`, `Y`): each as a DriftEvent, in row order, after its action on the bank
+        (an alarm's reopening, from the plant's newest committed row; the end of a
+        hold-over's raised forgetting)."""
+        out: list[DriftEvent] = []
         pending: dict[int, DriftEvent] = {}
         for r in np.flatnonzero(events).tolist():
-            slot, code = int(slot_arr[r]), int(events[r])
+            slot, code = int(slots[r]), int(events[r])
             if code == EV_HOLD_OVER:
                 if slot in self._saved_lambda:
                     bank.set_lambda_theta(slot, self._saved_lambda.pop(slot))
                 continue
-            event = self._event(slot, r, code, step.theta_hat[r], float(seq_arr[r]),
-                                float(t_arr[r]), scores[r])
+            event = self._event(slot, r, code, theta_hat[r], float(seq[r]), float(t[r]),
+                                scores[r])
             out.append(event)
             if code == EV_ALARM:
                 pending[slot] = event
         for slot, event in pending.items():
-            last = int(np.flatnonzero(step.ok & (slot_arr == slot))[-1])  # its newest row
-            self._act(bank, slot, event, Y_arr[last], step.x_hat[last])
+            last = int(np.flatnonzero(ok & (slots == slot))[-1])  # its newest row
+            self._act(bank, slot, event, Y[last], x_hat[last])
         return out
 
     def _event(self, slot: int, row: int, code: int, theta_now: np.ndarray, seq: float,

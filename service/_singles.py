@@ -1,0 +1,170 @@
+"""The compiled path of the commonest micro-batch: single Samples, at most one per plant, each
+the next seq of its plant.
+
+Why: at a moderate rate (tens of thousands of samples a second spread over a fleet) the
+worker's micro-batches hold one sample each of ~100 plants, and `Fleet._apply`'s general
+bookkeeping — ordering, duplicates, gaps, reorder buffers, write-back, the publishing
+schedule, the detector's arguments — is ≈ 100 numpy calls on arrays that small, each ≈ 1–3 µs
+when the caches are cold: more than the kernel's own work. `step_singles` does all of it in
+one call, with the same rules and bit-identical results, and refuses (returns -1, having
+changed nothing) any micro-batch that needs more than these rules:
+
+* a plant twice, a duplicate or a seq jump (reorder buffers, gap reports): the general path;
+* a plant waiting for its first measurement as x0, or with the plain recursion (safeguards
+  off), which the kernel does not step: the general path.
+
+The per-sample rules it applies are those of `Fleet._apply` and `Fleet._schedule`, for rows
+sorted by slot (that order is the general path's too, so rows, reports and updates come in
+the same order):
+
+* the observer steps (`engine._kernel.step_bank_runs`, every run one row); a row the kernel
+  refuses keeps its plant's state and watermark, and is reported by the caller;
+* a committed row becomes its plant's x̂, θ̂, σθ, innovation, NIS, t and last seq; applied
+  count + 1; the plant is dirty (to be checkpointed); a plant that lost samples to an
+  overflow is no longer marked (its seq continued);
+* ParamUpdates: row due when it is the plant's every-th applied sample; rate-limited plants
+  (min interval > 0) only if the interval has passed since their last update (then
+  ``last_publish = now``); due rows of plants without a limit first, then the limited ones;
+* the drift detector's recursion (`engine._drift._update_rows`) over the committed rows.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numba as nb
+import numpy as np
+
+from service.engine import DriftBank, ObserverBank, _drift, _kernel
+from service.engine._layout import CFG_SAFEGUARDS
+
+__all__ = ["NOT_THIS_PATH", "step_singles", "warm_up"]
+
+NOT_THIS_PATH: Final = -1
+_NO_SEQ: Final = -1  # (Fleet's watermark of a plant that has applied nothing yet)
+
+
+@nb.njit(cache=True, error_model="numpy", nogil=True)
+def step_singles(  # pragma: no cover - compiled
+    n: int, p: int, slots: np.ndarray, seq: np.ndarray, t: np.ndarray, Y: np.ndarray,
+    Psi: np.ndarray,
+    last_seq: np.ndarray, awaiting_x0: np.ndarray, lost: np.ndarray, applied: np.ndarray,
+    every: np.ndarray, min_interval: np.ndarray, last_publish: np.ndarray,
+    x_hat: np.ndarray, posterior: np.ndarray, theta: np.ndarray, theta_std: np.ndarray,
+    innovation: np.ndarray, nis: np.ndarray, t_last: np.ndarray, dirty: np.ndarray,
+    offsets: np.ndarray, states: np.ndarray, configs: np.ndarray, columns: np.ndarray,
+    n_scratch: int, starts: np.ndarray, drift_states: np.ndarray, drift_configs: np.ndarray,
+    now: float,
+    order: np.ndarray, outs: np.ndarray, status: np.ndarray, publish: np.ndarray,
+    events: np.ndarray, stats: np.ndarray, scores: np.ndarray,
+) -> int:
+    """Apply K single samples (row r: plant `slots[r]`, `seq[r]`, `t[r]`, `Y[r]` (n,),
+    `Psi[r]` (n, p)) as the module docstring says; the group's per-slot arrays, the bank's
+    (`offsets` … `n_scratch`) and the detectors' are updated in place.
+
+    Outputs, each of K rows, row i being the i-th row in slot order: `order` (its index in
+    the arguments), `outs` (its stream output row, `columns` of the kernel's; `starts`: where
+    x_hat, theta_hat, theta_std, innovation, nis, Gamma, K_x begin in it), `status` (the
+    kernel's), `events` / `stats` / `scores` (the detector's); `publish[:count]`: the rows to
+    publish, for the returned count. Returns `NOT_THIS_PATH` (nothing changed) for a
+    micro-batch that needs the general path."""
+    K = slots.shape[0]
+    order[:] = np.argsort(slots)
+    for i in range(K):
+        s = slots[order[i]]
+        if i > 0 and s == slots[order[i - 1]]:
+            return NOT_THIS_PATH
+        if awaiting_x0[s] or configs[s, CFG_SAFEGUARDS] == 0.0:
+            return NOT_THIS_PATH
+        if last_seq[s] != _NO_SEQ and seq[order[i]] != last_seq[s] + 1:
+            return NOT_THIS_PATH
+    run_slots = np.empty(K, dtype=np.int64)
+    Ys = np.empty((K, n))
+    Psis = np.empty((K, n, p))
+    for i in range(K):
+        r = order[i]
+        run_slots[i] = slots[r]
+        Ys[i] = Y[r]
+        Psis[i] = Psi[r]
+    runs = np.arange(K + 1)
+    _kernel.step_bank_runs(n, p, offsets, states, configs, run_slots, runs, runs[:K], Ys,
+                           Psis, outs, columns, status, n_scratch)
+    o_x, o_th, o_sd, o_in, o_nis, o_g, o_k = (starts[0], starts[1], starts[2], starts[3],
+                                              starts[4], starts[5], starts[6])
+    ok = np.empty(K, dtype=np.bool_)
+    due = np.zeros(K, dtype=np.bool_)
+    seq_f = np.empty(K)
+    t_s = np.empty(K)
+    for i in range(K):
+        r = order[i]
+        s = run_slots[i]
+        lost[s] = False
+        seq_f[i] = seq[r]
+        t_s[i] = t[r]
+        ok[i] = status[i] == _kernel.STATUS_OK
+        if not ok[i]:
+            continue
+        for j in range(n):
+            x_hat[s, j] = outs[i, o_x + j]
+            innovation[s, j] = outs[i, o_in + j]
+        for j in range(p):
+            theta[s, j] = outs[i, o_th + j]
+            theta_std[s, j] = outs[i, o_sd + j]
+        nis[s] = outs[i, o_nis]
+        posterior[s] = True
+        t_last[s] = t[r]
+        last_seq[s] = seq[r]
+        due[i] = (applied[s] + 1) % every[s] == 0
+        applied[s] += 1
+        dirty[s] = True
+    count = 0
+    for limited in (False, True):
+        for i in range(K):
+            s = run_slots[i]
+            if not due[i] or (min_interval[s] > 0.0) != limited:
+                continue
+            if limited and now - last_publish[s] < min_interval[s]:
+                continue
+            publish[count] = i
+            count += 1
+    for c in range(count):
+        last_publish[run_slots[publish[c]]] = now
+    innov = np.empty((K, n))
+    gamma = np.empty((K, n, p))
+    gain = np.empty((K, n, n))
+    theta_hat = np.empty((K, p))
+    for i in range(K):
+        for j in range(n):
+            innov[i, j] = outs[i, o_in + j]
+            for q in range(p):
+                gamma[i, j, q] = outs[i, o_g + j * p + q]
+            for q in range(n):
+                gain[i, j, q] = outs[i, o_k + j * n + q]
+        for j in range(p):
+            theta_hat[i, j] = outs[i, o_th + j]
+    _drift._update_rows(n, p, drift_states, drift_configs, run_slots, ok, innov, gamma, gain,
+                        Psis, theta_hat, seq_f, t_s, events, stats, scores)
+    return count
+
+
+def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
+    """Load `step_singles` (from numba's cache; compiling on a first run) by applying one
+    sample to `slot` of a throwaway bank and detector bank, with throwaway per-slot arrays.
+
+    One version serves every call: the Fleet passes C-contiguous, writeable arrays only
+    (`_fleet._plain`), of the same dtypes and dimensions whatever the shape (n, p)."""
+    n, p, cap = bank.n_states, bank.n_params, bank.capacity
+    arrays = bank.kernel_arrays()
+    drift_states, drift_configs = drift.kernel_arrays()
+    flags = [np.zeros(cap, dtype=np.bool_) for _ in range(4)]  # awaiting_x0 … dirty
+    step_singles(
+        n, p, np.array([slot], dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1),
+        np.zeros((1, n)), np.zeros((1, n, p)), np.full(cap, _NO_SEQ, dtype=np.int64),
+        flags[0], flags[1], np.zeros(cap, dtype=np.int64), np.ones(cap, dtype=np.int64),
+        np.zeros(cap), np.zeros(cap), np.zeros((cap, n)), flags[2], np.zeros((cap, p)),
+        np.zeros((cap, p)), np.zeros((cap, n)), np.zeros(cap), np.zeros(cap), flags[3],
+        arrays.offsets, arrays.states, arrays.configs, arrays.stream_columns,
+        arrays.scratch, arrays.stream_starts, drift_states, drift_configs, 0.0,
+        np.empty(1, dtype=np.int64), np.empty((1, arrays.stream_columns.shape[0])),
+        np.empty(1, dtype=np.int64), np.empty(1, dtype=np.int64),
+        np.empty(1, dtype=np.int64), np.empty(1), np.empty((1, p)))
