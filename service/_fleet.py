@@ -44,6 +44,7 @@ import heapq
 import itertools
 import json
 import math
+import operator
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -444,19 +445,38 @@ class _Rows:
     counts: list[int] = field(default_factory=list)
     arrival: list[int] = field(default_factory=list)  # each message's index in the batch
 
-    def add_part(self, messages: list[tuple[Plant, bytes, int]], K: int, seq: np.ndarray,
+    def add_part(self, plants: list[Plant], arrivals: list[int], K: int, seq: np.ndarray,
                  t: np.ndarray, y: np.ndarray, u: np.ndarray | None, psi: np.ndarray | None
                  ) -> None:
-        """`messages` (plant, payload, arrival) decoded together, K rows each: one part whose
-        columns hold their rows one message after the other."""
-        self.slots.extend([plant.slot for plant, _, _ in messages])
-        self.counts.extend([K] * len(messages))
-        self.arrival.extend([arrival for _, _, arrival in messages])
+        """Messages of `plants` (their indices in the micro-batch: `arrivals`) decoded
+        together, K rows each: one part whose columns hold their rows one message after the
+        other."""
+        self.slots.extend(map(_SLOT, plants))
+        self.counts.extend([K] * len(plants))
+        self.arrival.extend(arrivals)
         self.seq.append(seq)
         self.t.append(t)
         self.y.append(y)
         self.u.append(u)
         self.psi.append(psi)
+
+
+_KIND: Final = operator.attrgetter("kind")
+_SLOT: Final = operator.attrgetter("slot")
+
+
+class _Pending(NamedTuple):
+    """msgpack messages of plants of one kind, waiting to be decoded together: message i is
+    `payloads[i]` of `plants[i]`, the micro-batch's message `arrivals[i]`."""
+
+    plants: list[Plant]
+    payloads: list[bytes]
+    arrivals: list[int]
+
+    def pick(self, index: np.ndarray) -> tuple[list[Plant], list[int]]:
+        """The plants and arrivals of messages `index`."""
+        chosen = index.tolist()
+        return [self.plants[i] for i in chosen], [self.arrivals[i] for i in chosen]
 
 
 @dataclass(frozen=True, slots=True)
@@ -1112,10 +1132,25 @@ class Fleet:
         """Apply a micro-batch of ``(plant_id, payload, encoding)`` sample messages."""
         result = IngestResult()
         by_group: dict[int, tuple[_Group, _Rows]] = {}
-        canonical: dict[tuple[int, int, int, bool, bool], list[tuple[Plant, bytes, int]]] = {}
-        plants = self.plants
+        # msgpack messages by the kind of their plant, as (plants, payloads, arrivals).
+        canonical: dict[tuple[int, int, int, bool, bool], _Pending] = {}
+        if messages:
+            # The usual micro-batch — registered plants of one kind, all msgpack — sorted in
+            # C loops (transposed, looked up, compared) instead of one Python step a message
+            # (≈ 1 µs of a single Sample's ≈ 3 µs at the sustained rate).
+            ids, payloads, encodings = zip(*messages, strict=True)
+            try:
+                plants = list(map(self.plants.__getitem__, ids))
+            except KeyError:  # an unknown plant: the loop below reports it
+                pass
+            else:
+                kinds = set(map(_KIND, plants))
+                if len(kinds) == 1 and encodings.count(codec.MSGPACK_ENCODING) == len(ids):
+                    canonical[kinds.pop()] = _Pending(plants, list(payloads),
+                                                      list(range(len(plants))))
+                    messages = ()
         for arrival, (plant_id, payload, encoding) in enumerate(messages):
-            plant = plants.get(plant_id)
+            plant = self.plants.get(plant_id)
             if plant is None:
                 result.received += 1
                 result.rejected += 1
@@ -1127,14 +1162,16 @@ class Fleet:
                 ), now, result.out)
                 continue
             if encoding == codec.MSGPACK_ENCODING:
-                found = canonical.get(plant.kind)
-                if found is None:
-                    found = canonical[plant.kind] = []
-                found.append((plant, payload, arrival))
+                pending = canonical.get(plant.kind)
+                if pending is None:
+                    pending = canonical[plant.kind] = _Pending([], [], [])
+                pending.plants.append(plant)
+                pending.payloads.append(payload)
+                pending.arrivals.append(arrival)
                 continue
             self._decode_one(plant, payload, encoding, arrival, by_group, result, now)
-        for items in canonical.values():
-            self._decode_canonical(items[0][0].layout, items, by_group, result, now)
+        for pending in canonical.values():
+            self._decode_canonical(pending, by_group, result, now)
         for group, rows in by_group.values():
             self._apply(group, rows, result, now)
         return result
@@ -1169,35 +1206,38 @@ class Fleet:
         rows.u.append(batch.u)
         rows.psi.append(batch.psi)
 
-    def _decode_canonical(self, layout: SampleLayout, items: list[tuple[Plant, bytes, int]],
-                          by_group: dict[int, tuple[_Group, _Rows]], result: IngestResult,
-                          now: float) -> None:
+    def _decode_canonical(self, pending: _Pending, by_group: dict[int, tuple[_Group, _Rows]],
+                          result: IngestResult, now: float) -> None:
         """msgpack messages for plants of one layout: single Samples and then SampleBatches
         decoded together where they are in our encoder's exact layout (one vectorised pass
         instead of ≈ 2 µs a Sample, ≈ 26 µs a 100-sample batch), the rest one by one."""
-        if len(items) < _VECTOR_MIN:
-            for plant, payload, arrival in items:
+        plants, payloads, arrivals = pending
+        if len(plants) < _VECTOR_MIN:
+            for plant, payload, arrival in zip(plants, payloads, arrivals, strict=True):
                 self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group,
                                  result, now)
             return
-        decoded = codec.decode_canonical_samples([payload for _, payload, _ in items], layout)
+        decoded = codec.decode_canonical_samples(payloads, plants[0].layout)
         ok = decoded.ok
-        rows = self._rows_for(items[0][0], by_group)
+        rows = self._rows_for(plants[0], by_group)
         index = np.flatnonzero(ok)
         result.received += int(index.size)
+        if index.size == len(plants):  # (the usual case: every message a canonical Sample)
+            rows.add_part(plants, arrivals, 1, decoded.seq, decoded.t, decoded.y, decoded.u,
+                          decoded.psi)
+            return
         if index.size:
-            rows.add_part([items[i] for i in index.tolist()], 1, decoded.seq[index],
-                          decoded.t[index], decoded.y[index],
-                          None if decoded.u is None else decoded.u[index],
+            rows.add_part(*pending.pick(index), 1, decoded.seq[index], decoded.t[index],
+                          decoded.y[index], None if decoded.u is None else decoded.u[index],
                           None if decoded.psi is None else decoded.psi[index])
         rest = np.flatnonzero(~ok)
         if rest.shape[0] >= _VECTOR_MIN:  # SampleBatches, most likely: decoded block by block
-            batches = codec.decode_canonical_batches([items[i][1] for i in rest.tolist()],
-                                                     layout)
+            batches = codec.decode_canonical_batches([payloads[i] for i in rest.tolist()],
+                                                     plants[0].layout)
             for block in batches.blocks:
                 G, K = block.seq.shape
                 result.received += G * K
-                rows.add_part([items[i] for i in rest[block.rows].tolist()], K,
+                rows.add_part(*pending.pick(rest[block.rows]), K,
                               block.seq.reshape(-1), block.t.reshape(-1),
                               block.y.reshape(G * K, block.y.shape[2]),
                               None if block.u is None
@@ -1206,9 +1246,8 @@ class Fleet:
                               else block.psi.reshape(G * K, *block.psi.shape[2:]))
             rest = rest[~batches.ok]
         for i in rest.tolist():
-            plant, payload, arrival = items[i]
-            self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group, result,
-                             now)
+            self._decode_one(plants[i], payloads[i], codec.MSGPACK_ENCODING, arrivals[i],
+                             by_group, result, now)
 
     def _apply(self, group: _Group, rows: _Rows, result: IngestResult, now: float,
                expiring: Sequence[int] = (), everything: bool = False) -> None:
