@@ -681,7 +681,11 @@ def _param_rows(count: int, heads: list[bytes], epoch: npt.NDArray[np.uint64],
     What follows seq has one length and the same fixed bytes in every row: one (N, ·) byte
     matrix, filled column block by column block. What precedes it (the plant id, epoch, seq)
     varies in length; rows that share it (usually all) are completed in one matrix too, the
-    few others one by one."""
+    few others one by one. Fewer than `_SMALL_GROUP` rows are joined from their parts one by
+    one: the matrices' ≈ 40 numpy calls are most of a handful of rows' cost (a micro-batch at a
+    moderate load publishes a few updates: 7 rows, 120 → 25 µs)."""
+    if count < _SMALL_GROUP:
+        return _param_joined(count, heads, epoch, seq, t, vectors, nis)
     blocks = [(_T_KEY, t.astype(">f8").view(np.uint8).reshape(count, 8))]
     for name, vector in zip(_VECTOR_FIELDS, vectors, strict=True):
         head = _vector_head(name, vector.shape[1:])
@@ -724,6 +728,25 @@ def _param_rows(count: int, heads: list[bytes], epoch: npt.NDArray[np.uint64],
                                  _rows_of(tail[rows]), strict=True):
             out[i] = b"".join((heads[i], _uint(e) or b"", _SEQ_KEY, _uint(s) or b"", rest))
     return out
+
+
+def _param_joined(count: int, heads: list[bytes], epoch: npt.NDArray[np.uint64],
+                  seq: npt.NDArray[np.uint64], t: FloatArray, vectors: list[FloatArray],
+                  nis: FloatArray) -> list[bytes]:
+    """`_param_rows` of a few rows: each payload joined from its parts, the same bytes."""
+    keys = [_vector_head(name, vector.shape[1:]) or b""
+            for name, vector in zip(_VECTOR_FIELDS, vectors, strict=True)]
+    widths = [8 * vector.shape[1] for vector in vectors]
+    t_bytes, nis_bytes = t.astype(">f8").tobytes(), nis.astype(">f8").tobytes()
+    a, b, c, d = (np.ascontiguousarray(vector).tobytes() for vector in vectors)
+    wa, wb, wc, wd = widths
+    ka, kb, kc, kd = keys
+    return [b"".join((head, _uint(e) or b"", _SEQ_KEY, _uint(s) or b"", _T_KEY,
+                      t_bytes[8 * i : 8 * i + 8], ka, a[wa * i : wa * (i + 1)],
+                      kb, b[wb * i : wb * (i + 1)], kc, c[wc * i : wc * (i + 1)],
+                      kd, d[wd * i : wd * (i + 1)], _NIS_KEY, nis_bytes[8 * i : 8 * i + 8]))
+            for i, (head, e, s) in enumerate(zip(heads, epoch.tolist(), seq.tolist(),
+                                                 strict=True))]
 
 
 def _param_matrix(heads: list[bytes], size: int, epoch_form: int, epoch: npt.NDArray[np.uint64],

@@ -632,6 +632,12 @@ def test_a_uniform_fleet_and_a_mixed_one_take_the_vectorised_path(
     assert encode_param_updates(ids, *lists) == want
     wide = np.repeat(columns[3], 2, axis=1)  # a strided (non-contiguous) view of it
     assert updates(ids, [*columns[:3], wide[:, ::2], *columns[4:]]) == want
+    for few in (1, 7, 15):  # fewer rows than _SMALL_GROUP: each joined from its parts
+        assert few < codec._SMALL_GROUP
+        assert updates(ids[:few], [c[:few] for c in columns]) == want[:few]
+        assert updates(mixed_ids[-few:], [c[-few:] for c in mixed_columns]) == want_mixed[-few:]
+        head, tail = [c[:few] for c in columns[:3]], [c[:few] for c in columns[4:]]
+        assert updates(ids[:few], [*head, wide[:few, ::2], *tail]) == want[:few]
 
 
 def test_many_param_updates_refuse_the_first_invalid_row() -> None:
