@@ -1439,17 +1439,19 @@ class Fleet:
 
         slots = np.asarray(rows.slots, dtype=np.int64)
         seq, t, Y = whole(rows.seq), whole(rows.t), whole(rows.y).reshape(K, n)
-        U = self._inputs(rows, whole)
-        Psi, psi_known = self._device_psi(rows, n, p, K, whole)
-        self._library_psi(group, slots, Y, U, Psi, psi_known)
-        Psi = _plain(Psi)
+        if all(part is not None for part in rows.psi):  # (the device sent every Ψ)
+            Psi = whole(cast("list[np.ndarray]", rows.psi)).reshape(K, n, p)
+        else:
+            Psi, psi_known = self._device_psi(rows, n, p, K, whole)
+            self._library_psi(group, slots, Y, self._inputs(rows, whole), Psi, psi_known)
+            Psi = _plain(Psi)
         bank, drift = group.bank, group.drift
         arrays = bank.kernel_arrays()
         drift_states, drift_configs = drift.kernel_arrays()
         order = np.empty(K, dtype=np.int64)
         outs = np.empty((K, arrays.stream_columns.shape[0]))
         status = np.empty(K, dtype=np.int64)
-        publish = np.empty(K, dtype=np.int64)
+        publish = np.empty(K + 2, dtype=np.int64)
         events = np.empty(K, dtype=np.int64)
         stats = np.empty(K)
         scores = np.empty((K, p))
@@ -1463,19 +1465,20 @@ class Fleet:
         if count == NOT_THIS_PATH:
             return False
         row_slots, seq, t = slots[order], seq[order], t[order]
+        refused = int(publish[-1])
+        result.applied += K - refused
         ok = status == STATUS_OK
-        if not ok.all():
+        if refused:
             for i in np.flatnonzero(~ok).tolist():
                 r = int(order[i])
                 error = status_error(int(status[i]), Y[r], Psi[r], f"Y[{i}]", f"Psi[{i}]")
                 self._refused_step(group.plants[int(row_slots[i])], error, int(seq[i]),
                                    result, now)
-        result.applied += int(np.count_nonzero(ok))
         if count:
             due = publish[:count]
             self._emit_updates(group, row_slots[due], seq[due], t[due],
                                bank.stream_views(outs[due]), result.out)
-        if events.any():
+        if publish[-2]:  # an event of the detector
             step = bank.stream_views(outs)
             for event in drift.report(bank, row_slots, events, scores, ok, step["theta_hat"],
                                       step["x_hat"], seq.astype(np.float64), t, Y[order]):

@@ -65,9 +65,11 @@ def step_singles(  # pragma: no cover - compiled
     Outputs, each of K rows, row i being the i-th row in slot order: `order` (its index in
     the arguments), `outs` (its stream output row, `columns` of the kernel's; `starts`: where
     x_hat, theta_hat, theta_std, innovation, nis, Gamma, K_x begin in it), `status` (the
-    kernel's), `events` / `stats` / `scores` (the detector's); `publish[:count]`: the rows to
-    publish, for the returned count. Returns `NOT_THIS_PATH` (nothing changed) for a
-    micro-batch that needs the general path."""
+    kernel's), `events` / `stats` / `scores` (the detector's); `publish` (K + 2 long): the
+    rows to publish in ``publish[:count]``, for the returned count, then whether the detector
+    has any event (``publish[-2]``: 0 or 1) and how many rows the kernel refused
+    (``publish[-1]``). Returns `NOT_THIS_PATH` (nothing changed) for a micro-batch that needs
+    the general path."""
     K = slots.shape[0]
     order[:] = np.argsort(slots)
     for i in range(K):
@@ -92,6 +94,7 @@ def step_singles(  # pragma: no cover - compiled
     o_x, o_th, o_sd, o_in, o_nis, o_g, o_k = (starts[0], starts[1], starts[2], starts[3],
                                               starts[4], starts[5], starts[6])
     ok = np.empty(K, dtype=np.bool_)
+    refused = 0
     due = np.zeros(K, dtype=np.bool_)
     seq_f = np.empty(K)
     t_s = np.empty(K)
@@ -103,6 +106,7 @@ def step_singles(  # pragma: no cover - compiled
         t_s[i] = t[r]
         ok[i] = status[i] == _kernel.STATUS_OK
         if not ok[i]:
+            refused += 1
             continue
         for j in range(n):
             x_hat[s, j] = outs[i, o_x + j]
@@ -144,6 +148,12 @@ def step_singles(  # pragma: no cover - compiled
             theta_hat[i, j] = outs[i, o_th + j]
     _drift._update_rows(n, p, drift_states, drift_configs, run_slots, ok, innov, gamma, gain,
                         Psis, theta_hat, seq_f, t_s, events, stats, scores)
+    publish[K] = 0
+    for i in range(K):
+        if events[i] != 0:
+            publish[K] = 1
+            break
+    publish[K + 1] = refused
     return count
 
 
@@ -166,5 +176,5 @@ def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
         arrays.offsets, arrays.states, arrays.configs, arrays.stream_columns,
         arrays.scratch, arrays.stream_starts, drift_states, drift_configs, 0.0,
         np.empty(1, dtype=np.int64), np.empty((1, arrays.stream_columns.shape[0])),
-        np.empty(1, dtype=np.int64), np.empty(1, dtype=np.int64),
+        np.empty(1, dtype=np.int64), np.empty(3, dtype=np.int64),
         np.empty(1, dtype=np.int64), np.empty(1), np.empty((1, p)))

@@ -151,6 +151,8 @@ class ObserverBank:
         self._stream_blocks = _blocks(self._layout.stream_fields())
         self._all_columns = np.arange(self._layout.output_size, dtype=np.int64)
         self._stream_columns = self._layout.stream_columns()
+        self._stream_starts = np.array([start for _, start, _, _ in self._stream_blocks],
+                                       dtype=np.int64)
         self._scratch = _kernel.scratch_rows(n, p)
         self._states = np.zeros((capacity, self._layout.state_size))
         self._configs = np.zeros((capacity, self._layout.config_size))
@@ -320,6 +322,7 @@ class ObserverBank:
         twin._layout, twin._offsets = self._layout, self._offsets
         twin._output_blocks, twin._stream_blocks = self._output_blocks, self._stream_blocks
         twin._all_columns, twin._stream_columns = self._all_columns, self._stream_columns
+        twin._stream_starts = self._stream_starts
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
         twin._states, twin._configs, twin._occupied, twin._free = states, configs, occupied, free
         return twin
@@ -395,8 +398,7 @@ class ObserverBank:
         """The bank's arrays as the compiled kernels take them, for a compiled caller that
         steps the bank itself (`service._singles`). Valid until the bank grows (`add`)."""
         return KernelArrays(self._offsets, self._states, self._configs, self._stream_columns,
-                            self._scratch, np.array([start for _, start, _, _
-                                                     in self._stream_blocks], dtype=np.int64))
+                            self._scratch, self._stream_starts)
 
     def stream_views(self, outs: np.ndarray) -> dict[str, np.ndarray]:
         """Stream output rows (`kernel_arrays().stream_columns` of the kernel's) as the
