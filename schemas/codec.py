@@ -145,13 +145,16 @@ __all__ = [
     "MAX_NDIM",
     "MAX_STR_BYTES",
     "MSGPACK_ENCODING",
+    "SEQ_NO_WIDTH",
     "BatchBlock",
     "CanonicalBatches",
+    "CanonicalPlans",
     "CanonicalSamples",
     "FastBatch",
     "FastSample",
     "Format",
     "SampleLayout",
+    "canonical_plans",
     "decode",
     "decode_batch_fast",
     "decode_canonical_batches",
@@ -1222,7 +1225,7 @@ class _Plans(dict[int, _Plan]):
     ``batches`` holds the SampleBatch layouts of the same plant, built on first use per batch
     size K (see `_batch_plans`)."""
 
-    __slots__ = ("batches", "by_length", "key")
+    __slots__ = ("arrays", "batches", "by_length", "key")
 
     def __init__(self, key: tuple[int, int, int, bool, bool], plans: list[_Plan]) -> None:
         super().__init__((plan.length << 4 | plan.width, plan) for plan in plans)
@@ -1230,6 +1233,7 @@ class _Plans(dict[int, _Plan]):
         self.key = key
         self.batches: dict[int, dict[int, _BatchPlan]] = {}
         self.by_length: dict[int, list[_Plan]] = {}
+        self.arrays: dict[int, CanonicalPlans] = {}  # `canonical_plans`, by length
         for plan in plans:
             self.by_length.setdefault(plan.length, []).append(plan)
 
@@ -1270,6 +1274,8 @@ _PSI_NIL: Final = b"\xa3psi\xc0"
 _BE_DOUBLE: Final = struct.Struct(">d")
 _UINT_SIZES: Final = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
 _NO_WIDTH: Final = 15
+SEQ_NO_WIDTH: Final = _NO_WIDTH
+_ALL_BITS: Final = 2**64 - 1
 #: seq's head byte (the payload's 9th) → bytes that follow it; _NO_WIDTH if not a msgpack uint.
 _SEQ_WIDTHS: Final = bytes(0 if b < 0x80 else _UINT_SIZES.get(b, _NO_WIDTH) for b in range(256))
 _SEQ_WIDTH_TABLE: Final = np.frombuffer(_SEQ_WIDTHS, np.uint8)
@@ -1635,6 +1641,41 @@ def _pick(items: Sequence[bytes], rows: IntArray) -> Sequence[bytes]:
     if rows.shape[0] == 1:
         return [items[int(rows[0])]]
     return cast("tuple[bytes, ...]", operator.itemgetter(*rows.tolist())(items))
+
+
+class CanonicalPlans(NamedTuple):
+    """The canonical single-Sample layouts of one byte length, as arrays, for a compiled
+    decoder that gives `decode_canonical_samples`' verdict (the service's). `plans` (P, 7)
+    int64, one row per layout: seq width (bytes after its head byte, 0 for a positive
+    fixint), where t's key starts (its big-endian value 3 bytes on), where y's, u's and Ψ's
+    little-endian values start (u and Ψ: -1 if nil), and rows ``[first, end)`` of `windows`,
+    its fixed bytes as (offset, want, mask) uint64 rows: a row's 8 bytes at offset, read as a
+    little-endian word and masked, must equal want. `widths` (256,) uint8: seq's width by
+    its head byte (the payload's 9th), `SEQ_NO_WIDTH` if it is no msgpack uint."""
+
+    plans: IntArray
+    windows: npt.NDArray[np.uint64]
+    widths: npt.NDArray[np.uint8]
+
+
+def canonical_plans(layout: SampleLayout | PlantSpec, length: int) -> CanonicalPlans | None:
+    """`CanonicalPlans` of the payloads of `length` bytes for `layout`; None if no canonical
+    Sample of it has that length."""
+    plans = _layout(layout).canonical.plans
+    found = plans.arrays.get(length)
+    if found is None and length in plans.by_length:
+        rows: list[tuple[int, ...]] = []
+        windows: list[tuple[int, int, int]] = []
+        for plan in plans.by_length[length]:
+            first = len(windows)
+            windows += [(at, int(want), _ALL_BITS if mask is None else int(mask))
+                        for at, want, mask in plan.windows]
+            rows.append((plan.width, plan.t_at, plan.y0, -1 if plan.u0 is None else plan.u0,
+                         -1 if plan.psi0 is None else plan.psi0, first, len(windows)))
+        found = plans.arrays[length] = CanonicalPlans(
+            np.array(rows, dtype=np.int64), np.array(windows, dtype=np.uint64),
+            _SEQ_WIDTH_TABLE)
+    return found
 
 
 def decode_canonical_samples(

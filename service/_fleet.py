@@ -70,7 +70,7 @@ from schemas.messages import (
     PlantSpec,
     TermChange,
 )
-from service._singles import NOT_THIS_PATH, step_singles
+from service._singles import NOT_THIS_PATH, decode_samples, step_singles
 from service._store import EncodedRecords, EncodedRow, PlantRecord, Store, pack_columns
 from service.engine import (
     DriftBank,
@@ -1217,7 +1217,7 @@ class Fleet:
                 self._decode_one(plant, payload, codec.MSGPACK_ENCODING, arrival, by_group,
                                  result, now)
             return
-        decoded = codec.decode_canonical_samples(payloads, plants[0].layout)
+        decoded = decode_samples(payloads, plants[0].layout)
         ok = decoded.ok
         rows = self._rows_for(plants[0], by_group)
         index = np.flatnonzero(ok)

@@ -30,15 +30,25 @@ the same order):
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Final
 
 import numba as nb
 import numpy as np
 
+from schemas.codec import (
+    CanonicalSamples,
+    SampleLayout,
+    canonical_plans,
+    decode_canonical_samples,
+    encode,
+)
+from schemas.messages import PlantSpec, Sample
 from service.engine import DriftBank, ObserverBank, _drift, _kernel
 from service.engine._layout import CFG_SAFEGUARDS
 
-__all__ = ["NOT_THIS_PATH", "step_singles", "warm_up"]
+__all__ = ["NOT_THIS_PATH", "decode_samples", "step_singles", "warm_up"]
 
 NOT_THIS_PATH: Final = -1
 _NO_SEQ: Final = -1  # (Fleet's watermark of a plant that has applied nothing yet)
@@ -158,12 +168,17 @@ def step_singles(  # pragma: no cover - compiled
 
 
 def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
-    """Load `step_singles` (from numba's cache; compiling on a first run) by applying one
-    sample to `slot` of a throwaway bank and detector bank, with throwaway per-slot arrays.
+    """Load `step_singles` and the decoder of `decode_samples` (from numba's cache; compiling
+    on a first run) by applying one sample to `slot` of a throwaway bank and detector bank,
+    with throwaway per-slot arrays, and decoding one.
 
-    One version serves every call: the Fleet passes C-contiguous, writeable arrays only
-    (`_fleet._plain`), of the same dtypes and dimensions whatever the shape (n, p)."""
+    One version of each serves every call: the Fleet passes C-contiguous, writeable arrays
+    only (`_fleet._plain`), of the same dtypes and dimensions whatever the shape (n, p), and
+    the decoder reads a read-only byte matrix."""
     n, p, cap = bank.n_states, bank.n_params, bank.capacity
+    spec = PlantSpec(n_states=n, n_params=p, dt=1.0)
+    sample = encode(Sample(seq=0, t=0.0, y=np.zeros(n), psi=np.zeros((n, p))))
+    assert decode_samples([sample] * 2, SampleLayout.of(spec)).ok.all()
     arrays = bank.kernel_arrays()
     drift_states, drift_configs = drift.kernel_arrays()
     flags = [np.zeros(cap, dtype=np.bool_) for _ in range(4)]  # awaiting_x0 … dirty
@@ -178,3 +193,124 @@ def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
         np.empty(1, dtype=np.int64), np.empty((1, arrays.stream_columns.shape[0])),
         np.empty(1, dtype=np.int64), np.empty(3, dtype=np.int64),
         np.empty(1, dtype=np.int64), np.empty(1), np.empty((1, p)))
+
+
+@nb.njit(cache=True, error_model="numpy", nogil=True)
+def _decode_rows(  # pragma: no cover - compiled
+    matrix: np.ndarray, plans: np.ndarray, windows: np.ndarray, widths: np.ndarray,
+    seq: np.ndarray, t_bytes: np.ndarray, y_bytes: np.ndarray, u_bytes: np.ndarray,
+    psi_bytes: np.ndarray, values: np.ndarray, has_u: np.ndarray, has_psi: np.ndarray,
+    ok: np.ndarray,
+) -> None:
+    """`decode_samples` of payloads of one length, the rows of `matrix` (see
+    `codec.CanonicalPlans` for `plans`, `windows`, `widths`): each row's verdict and values,
+    before the uniformity rule. The value columns come as byte views (`t_bytes` (K, 8), the
+    others (K, 8·k)) and together as `values` (K, 1 + n + m + n·p) float64, filled in row
+    order (for the finiteness test)."""
+    # The fixed bytes of each plan, one (position, mask, want) entry per byte a window masks.
+    fixed = np.zeros((windows.shape[0] * 8, 3), dtype=np.int64)
+    starts = np.zeros(plans.shape[0] + 1, dtype=np.int64)
+    count = 0
+    for q in range(plans.shape[0]):
+        starts[q] = count
+        for w in range(plans[q, 5], plans[q, 6]):
+            for k in range(8):
+                mask = (windows[w, 2] >> np.uint64(8 * k)) & np.uint64(0xFF)
+                if mask:
+                    fixed[count, 0] = windows[w, 0] + k
+                    fixed[count, 1] = mask
+                    fixed[count, 2] = (windows[w, 1] >> np.uint64(8 * k)) & np.uint64(0xFF)
+                    count += 1
+        starts[q + 1] = count
+    n_y, n_u, n_psi = y_bytes.shape[1], u_bytes.shape[1], psi_bytes.shape[1]
+    for r in range(matrix.shape[0]):
+        row = matrix[r]
+        ok[r] = False
+        has_u[r] = False
+        has_psi[r] = False
+        width = widths[row[8]]
+        plan = -1
+        for q in range(plans.shape[0]):
+            if plans[q, 0] == width:
+                plan = q
+        if plan < 0:
+            continue
+        good = True
+        for f in range(starts[plan], starts[plan + 1]):
+            if row[fixed[f, 0]] & fixed[f, 1] != fixed[f, 2]:
+                good = False
+                break
+        if not good:
+            continue
+        s = np.uint64(row[8])
+        if width:
+            s = np.uint64(0)
+            for k in range(width):
+                s = (s << np.uint64(8)) | np.uint64(row[9 + k])
+            if s > np.uint64(9223372036854775807):  # seq ≤ 2^63 - 1
+                continue
+        seq[r] = np.int64(s)
+        at = plans[plan, 1] + 3
+        for k in range(8):  # (big-endian)
+            t_bytes[r, 7 - k] = row[at + k]
+        at = plans[plan, 2]
+        for k in range(n_y):
+            y_bytes[r, k] = row[at + k]
+        at = plans[plan, 3]
+        if at >= 0:
+            has_u[r] = True
+            for k in range(n_u):
+                u_bytes[r, k] = row[at + k]
+        at = plans[plan, 4]
+        if at >= 0:
+            has_psi[r] = True
+            for k in range(n_psi):
+                psi_bytes[r, k] = row[at + k]
+        finite = True
+        for k in range(values.shape[1]):
+            if not math.isfinite(values[r, k]):
+                finite = False
+        ok[r] = finite
+
+
+def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> CanonicalSamples:
+    """`codec.decode_canonical_samples(payloads, layout)`, the same verdict and values, in one
+    compiled pass when every payload is a bytes object of one length (the usual micro-batch
+    of single Samples: ≈ 90 numpy calls fewer); else that function itself.
+
+    Rows that are not ok hold zeros here (the codec's may hold what it read before refusing
+    them): callers read ok rows only."""
+    count = len(payloads)
+    arrays = None
+    if count and set(map(type, payloads)) <= {bytes}:
+        length = len(payloads[0])
+        if list(map(len, payloads)).count(length) == count:
+            arrays = canonical_plans(layout, length)
+    if arrays is None:
+        return decode_canonical_samples(payloads, layout)
+    n, m, p = layout.n, layout.m, layout.p
+    seq = np.zeros(count, dtype=np.int64)
+    # t, y, u and Ψ side by side in one array: their bytes are written through views
+    values = np.zeros((count, 1 + n + m + n * p))
+    t, y, u = values[:, 0], values[:, 1 : 1 + n], values[:, 1 + n : 1 + n + m]
+    psi = values[:, 1 + n + m :]
+    as_bytes = values.view(np.uint8)
+    has_u = np.empty(count, dtype=np.bool_)
+    has_psi = np.empty(count, dtype=np.bool_)
+    ok = np.empty(count, dtype=np.bool_)
+    matrix = np.frombuffer(b"".join(payloads), np.uint8).reshape(count, length)
+    _decode_rows(matrix, arrays.plans, arrays.windows, arrays.widths, seq, as_bytes[:, :8],
+                 as_bytes[:, 8 : 8 * (1 + n)], as_bytes[:, 8 * (1 + n) : 8 * (1 + n + m)],
+                 as_bytes[:, 8 * (1 + n + m) :], values, has_u, has_psi, ok)
+    # (the columns as the codec returns them: contiguous arrays of their own)
+    t, y, u, psi = t.copy(), y.copy(), u.copy(), psi.reshape(count, n, p).copy()
+    for present in (has_u, has_psi):  # the fewer rows of a kind (on a tie, those with) fail
+        present &= ok
+        with_it = int(np.count_nonzero(present))
+        without = int(np.count_nonzero(ok)) - with_it
+        if with_it and without:
+            ok &= present if with_it > without else ~present
+    has_u &= ok
+    has_psi &= ok
+    return CanonicalSamples(ok, seq, t, y, u if has_u.any() else None,
+                            psi if has_psi.any() else None, has_u, has_psi)
