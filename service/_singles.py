@@ -51,6 +51,10 @@ from service.engine._layout import CFG_SAFEGUARDS
 __all__ = ["NOT_THIS_PATH", "decode_samples", "step_singles", "warm_up"]
 
 NOT_THIS_PATH: Final = -1
+# From about this many payloads on, the codec's vectorised decoder is as fast as the compiled
+# row loop (paired in one process, (2, 6) Samples: 400 rows 108 against 94 µs, 4,000 rows 738
+# against 769 µs).
+_DECODE_MAX: Final = 2048
 _NO_SEQ: Final = -1  # (Fleet's watermark of a plant that has applied nothing yet)
 
 
@@ -275,14 +279,15 @@ def _decode_rows(  # pragma: no cover - compiled
 
 def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> CanonicalSamples:
     """`codec.decode_canonical_samples(payloads, layout)`, the same verdict and values, in one
-    compiled pass when every payload is a bytes object of one length (the usual micro-batch
-    of single Samples: ≈ 90 numpy calls fewer); else that function itself.
+    compiled pass when every payload is a bytes object of one length and there are fewer
+    than `_DECODE_MAX` (the usual micro-batch of single Samples: ≈ 90 numpy calls fewer);
+    else that function itself.
 
     Rows that are not ok hold zeros here (the codec's may hold what it read before refusing
     them): callers read ok rows only."""
     count = len(payloads)
     arrays = None
-    if count and set(map(type, payloads)) <= {bytes}:
+    if 0 < count < _DECODE_MAX and set(map(type, payloads)) <= {bytes}:
         length = len(payloads[0])
         if list(map(len, payloads)).count(length) == count:
             arrays = canonical_plans(layout, length)
