@@ -202,15 +202,14 @@ def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
 @nb.njit(cache=True, error_model="numpy", nogil=True)
 def _decode_rows(  # pragma: no cover - compiled
     matrix: np.ndarray, plans: np.ndarray, windows: np.ndarray, widths: np.ndarray,
-    seq: np.ndarray, t_bytes: np.ndarray, y_bytes: np.ndarray, u_bytes: np.ndarray,
-    psi_bytes: np.ndarray, values: np.ndarray, has_u: np.ndarray, has_psi: np.ndarray,
-    ok: np.ndarray,
+    seq: np.ndarray, t: np.ndarray, y: np.ndarray, u: np.ndarray, psi: np.ndarray,
+    t_bytes: np.ndarray, y_bytes: np.ndarray, u_bytes: np.ndarray, psi_bytes: np.ndarray,
+    has_u: np.ndarray, has_psi: np.ndarray, ok: np.ndarray,
 ) -> None:
     """`decode_samples` of payloads of one length, the rows of `matrix` (see
     `codec.CanonicalPlans` for `plans`, `windows`, `widths`): each row's verdict and values,
-    before the uniformity rule. The value columns come as byte views (`t_bytes` (K, 8), the
-    others (K, 8·k)) and together as `values` (K, 1 + n + m + n·p) float64, filled in row
-    order (for the finiteness test)."""
+    the uniformity rule included. The value columns `t` (K,), `y` (K, n), `u` (K, m), `psi`
+    (K, n·p) come with their bytes as (K, 8·k) uint8 views, which are written."""
     # The fixed bytes of each plan, one (position, mask, want) entry per byte a window masks.
     fixed = np.zeros((windows.shape[0] * 8, 3), dtype=np.int64)
     starts = np.zeros(plans.shape[0] + 1, dtype=np.int64)
@@ -270,11 +269,30 @@ def _decode_rows(  # pragma: no cover - compiled
             has_psi[r] = True
             for k in range(n_psi):
                 psi_bytes[r, k] = row[at + k]
-        finite = True
-        for k in range(values.shape[1]):
-            if not math.isfinite(values[r, k]):
-                finite = False
+        finite = math.isfinite(t[r])
+        for k in range(y.shape[1]):
+            finite = finite and math.isfinite(y[r, k])
+        if has_u[r]:
+            for k in range(u.shape[1]):
+                finite = finite and math.isfinite(u[r, k])
+        if has_psi[r]:
+            for k in range(psi.shape[1]):
+                finite = finite and math.isfinite(psi[r, k])
         ok[r] = finite
+    for present in (has_u, has_psi):  # the fewer rows of a kind (on a tie, those with) fail
+        with_it = without = 0
+        for r in range(ok.shape[0]):
+            present[r] = present[r] and ok[r]
+            if present[r]:
+                with_it += 1
+            elif ok[r]:
+                without += 1
+        if with_it and without:
+            for r in range(ok.shape[0]):
+                ok[r] = ok[r] and present[r] == (with_it > without)
+    for r in range(ok.shape[0]):
+        has_u[r] = has_u[r] and ok[r]
+        has_psi[r] = has_psi[r] and ok[r]
 
 
 def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> CanonicalSamples:
@@ -295,27 +313,13 @@ def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> Canonical
         return decode_canonical_samples(payloads, layout)
     n, m, p = layout.n, layout.m, layout.p
     seq = np.zeros(count, dtype=np.int64)
-    # t, y, u and Ψ side by side in one array: their bytes are written through views
-    values = np.zeros((count, 1 + n + m + n * p))
-    t, y, u = values[:, 0], values[:, 1 : 1 + n], values[:, 1 + n : 1 + n + m]
-    psi = values[:, 1 + n + m :]
-    as_bytes = values.view(np.uint8)
-    has_u = np.empty(count, dtype=np.bool_)
-    has_psi = np.empty(count, dtype=np.bool_)
-    ok = np.empty(count, dtype=np.bool_)
+    t, y, u, psi = np.zeros(count), np.zeros((count, n)), np.zeros((count, m)), np.zeros(
+        (count, n * p))
+    has_u, has_psi, ok = (np.empty(count, dtype=np.bool_) for _ in range(3))
     matrix = np.frombuffer(b"".join(payloads), np.uint8).reshape(count, length)
-    _decode_rows(matrix, arrays.plans, arrays.windows, arrays.widths, seq, as_bytes[:, :8],
-                 as_bytes[:, 8 : 8 * (1 + n)], as_bytes[:, 8 * (1 + n) : 8 * (1 + n + m)],
-                 as_bytes[:, 8 * (1 + n + m) :], values, has_u, has_psi, ok)
-    # (the columns as the codec returns them: contiguous arrays of their own)
-    t, y, u, psi = t.copy(), y.copy(), u.copy(), psi.reshape(count, n, p).copy()
-    for present in (has_u, has_psi):  # the fewer rows of a kind (on a tie, those with) fail
-        present &= ok
-        with_it = int(np.count_nonzero(present))
-        without = int(np.count_nonzero(ok)) - with_it
-        if with_it and without:
-            ok &= present if with_it > without else ~present
-    has_u &= ok
-    has_psi &= ok
+    _decode_rows(matrix, arrays.plans, arrays.windows, arrays.widths, seq, t, y, u, psi,
+                 t.view(np.uint8).reshape(count, 8), y.view(np.uint8), u.view(np.uint8),
+                 psi.view(np.uint8), has_u, has_psi, ok)
     return CanonicalSamples(ok, seq, t, y, u if has_u.any() else None,
-                            psi if has_psi.any() else None, has_u, has_psi)
+                            psi.reshape(count, n, p) if has_psi.any() else None, has_u,
+                            has_psi)
