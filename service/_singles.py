@@ -26,6 +26,11 @@ the same order):
   (min interval > 0) only if the interval has passed since their last update (then
   ``last_publish = now``); due rows of plants without a limit first, then the limited ones;
 * the drift detector's recursion (`engine._drift._update_rows`) over the committed rows.
+
+`decode_samples` is the decoding before it, for the same reason: the codec's vectorised
+decoder of many single Samples (`codec.decode_canonical_samples`) is ≈ 90 numpy calls, most of
+a small micro-batch's decoding; for payloads of one length it gives the same verdict and values
+in one compiled pass over the layouts `codec.canonical_plans` describes.
 """
 
 from __future__ import annotations
@@ -52,8 +57,8 @@ __all__ = ["NOT_THIS_PATH", "decode_samples", "step_singles", "warm_up"]
 
 NOT_THIS_PATH: Final = -1
 # From about this many payloads on, the codec's vectorised decoder is as fast as the compiled
-# row loop (paired in one process, (2, 6) Samples: 400 rows 108 against 94 µs, 4,000 rows 738
-# against 769 µs).
+# row loop (paired in one process, (2, 6) Samples: 400 rows 111 against 85 µs, 4,000 rows 529
+# against 530 µs).
 _DECODE_MAX: Final = 2048
 _NO_SEQ: Final = -1  # (Fleet's watermark of a plant that has applied nothing yet)
 
