@@ -145,7 +145,6 @@ __all__ = [
     "MAX_NDIM",
     "MAX_STR_BYTES",
     "MSGPACK_ENCODING",
-    "SEQ_NO_WIDTH",
     "BatchBlock",
     "CanonicalBatches",
     "CanonicalPlans",
@@ -1274,8 +1273,6 @@ _PSI_NIL: Final = b"\xa3psi\xc0"
 _BE_DOUBLE: Final = struct.Struct(">d")
 _UINT_SIZES: Final = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
 _NO_WIDTH: Final = 15
-SEQ_NO_WIDTH: Final = _NO_WIDTH
-_ALL_BITS: Final = 2**64 - 1
 #: seq's head byte (the payload's 9th) → bytes that follow it; _NO_WIDTH if not a msgpack uint.
 _SEQ_WIDTHS: Final = bytes(0 if b < 0x80 else _UINT_SIZES.get(b, _NO_WIDTH) for b in range(256))
 _SEQ_WIDTH_TABLE: Final = np.frombuffer(_SEQ_WIDTHS, np.uint8)
@@ -1648,13 +1645,13 @@ class CanonicalPlans(NamedTuple):
     decoder that gives `decode_canonical_samples`' verdict (the service's). `plans` (P, 7)
     int64, one row per layout: seq width (bytes after its head byte, 0 for a positive
     fixint), where t's key starts (its big-endian value 3 bytes on), where y's, u's and Ψ's
-    little-endian values start (u and Ψ: -1 if nil), and rows ``[first, end)`` of `windows`,
-    its fixed bytes as (offset, want, mask) uint64 rows: a row's 8 bytes at offset, read as a
-    little-endian word and masked, must equal want. `widths` (256,) uint8: seq's width by
-    its head byte (the payload's 9th), `SEQ_NO_WIDTH` if it is no msgpack uint."""
+    little-endian values start (u and Ψ: -1 if nil), and rows ``[first, end)`` of `fixed`,
+    its fixed bytes as (offset, mask, want) int64 rows: the payload's byte at offset, and-ed
+    with mask, must equal want. `widths` (256,) uint8: seq's width by its head byte (the
+    payload's 9th); a width no layout has if it is no msgpack uint."""
 
     plans: IntArray
-    windows: npt.NDArray[np.uint64]
+    fixed: IntArray
     widths: npt.NDArray[np.uint8]
 
 
@@ -1665,16 +1662,17 @@ def canonical_plans(layout: SampleLayout | PlantSpec, length: int) -> CanonicalP
     found = plans.arrays.get(length)
     if found is None and length in plans.by_length:
         rows: list[tuple[int, ...]] = []
-        windows: list[tuple[int, int, int]] = []
+        fixed: list[tuple[int, int, int]] = []
         for plan in plans.by_length[length]:
-            first = len(windows)
-            windows += [(at, int(want), _ALL_BITS if mask is None else int(mask))
-                        for at, want, mask in plan.windows]
+            first = len(fixed)
+            for at, want, mask in plan.windows:  # (the windows' bytes that are fixed)
+                wants = int(want).to_bytes(8, "little")
+                masks = b"\xff" * 8 if mask is None else int(mask).to_bytes(8, "little")
+                fixed += [(at + k, masks[k], wants[k]) for k in range(8) if masks[k]]
             rows.append((plan.width, plan.t_at, plan.y0, -1 if plan.u0 is None else plan.u0,
-                         -1 if plan.psi0 is None else plan.psi0, first, len(windows)))
+                         -1 if plan.psi0 is None else plan.psi0, first, len(fixed)))
         found = plans.arrays[length] = CanonicalPlans(
-            np.array(rows, dtype=np.int64), np.array(windows, dtype=np.uint64),
-            _SEQ_WIDTH_TABLE)
+            np.array(rows, dtype=np.int64), np.array(fixed, dtype=np.int64), _SEQ_WIDTH_TABLE)
     return found
 
 

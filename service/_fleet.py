@@ -70,7 +70,7 @@ from schemas.messages import (
     PlantSpec,
     TermChange,
 )
-from service._singles import NOT_THIS_PATH, decode_samples, step_singles
+from service._singles import NO_SEQ, REFUSED, decode_samples, step_singles
 from service._store import EncodedRecords, EncodedRow, PlantRecord, Store, pack_columns
 from service.engine import (
     DriftBank,
@@ -91,7 +91,6 @@ __all__ = ["Checkpoint", "Fleet", "FleetFullError", "IngestResult", "Outgoing",
            "RegisterOutcome", "RegistrationRateError", "SpecConflictError", "UnknownPlantError",
            "observer_from_spec", "plant_state_bytes"]
 
-_NO_SEQ: Final = -1  # watermark of a plant that has applied nothing yet (seq is ≥ 0)
 _UNKNOWN_LIMITER_SIZE: Final = 4096  # rate-limiter entries kept for unknown plant ids
 _NOT_AN_ID: Final = "<not a plant id>"  # the one limiter of every key chunk that is no plant id
 _HINT_LIMITS: Final = {"max_array_len": 64, "max_map_len": 64, "max_str_len": 1024,
@@ -305,7 +304,7 @@ class _Group:
         self.plants: dict[int, Plant] = {}
         cap = self.bank.capacity
         self.drift = DriftBank(n, p, cap)
-        self.last_seq = np.full(cap, _NO_SEQ, dtype=np.int64)
+        self.last_seq = np.full(cap, NO_SEQ, dtype=np.int64)
         self.applied = np.zeros(cap, dtype=np.int64)
         self.duplicates = np.zeros(cap, dtype=np.int64)
         self.gaps = np.zeros(cap, dtype=np.int64)
@@ -351,7 +350,7 @@ class _Group:
         return slot
 
     def clear_slot(self, slot: int) -> None:
-        self.last_seq[slot] = _NO_SEQ
+        self.last_seq[slot] = NO_SEQ
         for name in ("applied", "duplicates", "gaps", "t", "x_hat",
                      "theta", "theta_std", "innovation", "nis"):
             getattr(self, name)[slot] = 0
@@ -527,7 +526,7 @@ class _Entry(NamedTuple):  # a tuple: thousands are made under the service's loc
             "detector": c.drift.snapshot(slot),
             "alerts": [json.loads(codec.encode(alert, "json")) for alert in self.alerts]}
         return PlantRecord(self.plant_id, self.spec, self.epoch,
-                           None if last_seq == _NO_SEQ else last_seq, counters,
+                           None if last_seq == NO_SEQ else last_seq, counters,
                            c.bank.snapshot(slot), self.format, drift_data)
 
 
@@ -587,7 +586,7 @@ class Checkpoint:
                 for at, blob in zip(where.tolist(), pack_columns(
                         {"detector": columns, "alerts": []}, where.shape[0]), strict=True):
                     drifts[at] = blob
-            last_seqs = [None if seq == _NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
+            last_seqs = [None if seq == NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
             made = Store.encode_columns(
                 [entry.plant_id for entry in chosen],
                 [entry.spec_key.decode() for entry in chosen],
@@ -908,7 +907,7 @@ class Fleet:
 
     def last_seq(self, plant: Plant) -> int | None:
         seq = int(plant.group.last_seq[plant.slot])
-        return None if seq == _NO_SEQ else seq
+        return None if seq == NO_SEQ else seq
 
     def model(self, plant_id: str) -> ModelSnapshot:
         """Everything known about one plant, as the ModelSnapshot message."""
@@ -1037,7 +1036,7 @@ class Fleet:
             self._remove(plant)
             raise
         counters = record.counters
-        group.last_seq[slot] = _NO_SEQ if record.last_seq is None else record.last_seq
+        group.last_seq[slot] = NO_SEQ if record.last_seq is None else record.last_seq
         group.applied[slot] = counters.get("samples_applied", 0)
         group.duplicates[slot] = counters.get("duplicates", 0)
         group.gaps[slot] = counters.get("gaps", 0)
@@ -1305,7 +1304,7 @@ class Fleet:
                 applied = self._sequential_mask(slots, seq, group.last_seq)
             # Gaps, against the previous applied row of the same plant (or the watermark).
             prev_applied = self._previous_applied(slots, seq, applied, group.last_seq)
-        jump = np.where(applied & (prev_applied != _NO_SEQ), seq - prev_applied - 1, 0)
+        jump = np.where(applied & (prev_applied != NO_SEQ), seq - prev_applied - 1, 0)
         # Plants with a jump, or with samples held, go through their reorder buffer (one
         # Python loop per such plant); all the others keep the vectorised rule above.
         slow: np.ndarray | None = None
@@ -1451,21 +1450,21 @@ class Fleet:
         order = np.empty(K, dtype=np.int64)
         outs = np.empty((K, arrays.stream_columns.shape[0]))
         status = np.empty(K, dtype=np.int64)
-        publish = np.empty(K + 2, dtype=np.int64)
+        publish = np.empty(K, dtype=np.int64)
         events = np.empty(K, dtype=np.int64)
         stats = np.empty(K)
         scores = np.empty((K, p))
-        count = step_singles(
+        outcome = step_singles(
             n, p, slots, seq, t, Y, Psi, group.last_seq, group.awaiting_x0, group.lost,
             group.applied, group.every, group.min_interval, group.last_publish, group.x_hat,
             group.posterior, group.theta, group.theta_std, group.innovation, group.nis,
             group.t, group.dirty, arrays.offsets, arrays.states, arrays.configs,
             arrays.stream_columns, arrays.scratch, arrays.stream_starts, drift_states,
             drift_configs, float(now), order, outs, status, publish, events, stats, scores)
-        if count == NOT_THIS_PATH:
+        if outcome == REFUSED:
             return False
+        count, any_event, refused = outcome
         row_slots, seq, t = slots[order], seq[order], t[order]
-        refused = int(publish[-1])
         result.applied += K - refused
         ok = status == STATUS_OK
         if refused:
@@ -1478,7 +1477,7 @@ class Fleet:
             due = publish[:count]
             self._emit_updates(group, row_slots[due], seq[due], t[due],
                                bank.stream_views(outs[due]), result.out)
-        if publish[-2]:  # an event of the detector
+        if any_event:
             step = bank.stream_views(outs)
             for event in drift.report(bank, row_slots, events, scores, ok, step["theta_hat"],
                                       step["x_hat"], seq.astype(np.float64), t, Y[order]):
@@ -1687,7 +1686,7 @@ class Fleet:
                 if s <= high or s in buf.rows:
                     dups += 1
                     break
-                if high == _NO_SEQ or s == high + 1:
+                if high == NO_SEQ or s == high + 1:
                     out.append((s, col))
                     high = s
                     release()

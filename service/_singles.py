@@ -6,7 +6,7 @@ worker's micro-batches hold one sample each of ~100 plants, and `Fleet._apply`'s
 bookkeeping — ordering, duplicates, gaps, reorder buffers, write-back, the publishing
 schedule, the detector's arguments — is ≈ 100 numpy calls on arrays that small, each ≈ 1–3 µs
 when the caches are cold: more than the kernel's own work. `step_singles` does all of it in
-one call, with the same rules and bit-identical results, and refuses (returns -1, having
+one call, with the same rules and bit-identical results, and refuses (returns `REFUSED`, having
 changed nothing) any micro-batch that needs more than these rules:
 
 * a plant twice, a duplicate or a seq jump (reorder buffers, gap reports): the general path;
@@ -53,14 +53,15 @@ from schemas.messages import PlantSpec, Sample
 from service.engine import DriftBank, ObserverBank, _drift, _kernel
 from service.engine._layout import CFG_SAFEGUARDS
 
-__all__ = ["NOT_THIS_PATH", "decode_samples", "step_singles", "warm_up"]
+__all__ = ["NO_SEQ", "REFUSED", "decode_samples", "step_singles", "warm_up"]
 
-NOT_THIS_PATH: Final = -1
+# What `step_singles` returns for a micro-batch it leaves to the general path.
+REFUSED: Final = (-1, 0, 0)
 # From about this many payloads on, the codec's vectorised decoder is as fast as the compiled
 # row loop (paired in one process, (2, 6) Samples: 400 rows 111 against 85 µs, 4,000 rows 529
 # against 530 µs).
 _DECODE_MAX: Final = 2048
-_NO_SEQ: Final = -1  # (Fleet's watermark of a plant that has applied nothing yet)
+NO_SEQ: Final = -1  # the watermark (last applied seq) of a plant that has applied nothing yet
 
 
 @nb.njit(cache=True, error_model="numpy", nogil=True)
@@ -76,7 +77,7 @@ def step_singles(  # pragma: no cover - compiled
     now: float,
     order: np.ndarray, outs: np.ndarray, status: np.ndarray, publish: np.ndarray,
     events: np.ndarray, stats: np.ndarray, scores: np.ndarray,
-) -> int:
+) -> tuple[int, int, int]:
     """Apply K single samples (row r: plant `slots[r]`, `seq[r]`, `t[r]`, `Y[r]` (n,),
     `Psi[r]` (n, p)) as the module docstring says; the group's per-slot arrays, the bank's
     (`offsets` … `n_scratch`) and the detectors' are updated in place.
@@ -84,21 +85,20 @@ def step_singles(  # pragma: no cover - compiled
     Outputs, each of K rows, row i being the i-th row in slot order: `order` (its index in
     the arguments), `outs` (its stream output row, `columns` of the kernel's; `starts`: where
     x_hat, theta_hat, theta_std, innovation, nis, Gamma, K_x begin in it), `status` (the
-    kernel's), `events` / `stats` / `scores` (the detector's); `publish` (K + 2 long): the
-    rows to publish in ``publish[:count]``, for the returned count, then whether the detector
-    has any event (``publish[-2]``: 0 or 1) and how many rows the kernel refused
-    (``publish[-1]``). Returns `NOT_THIS_PATH` (nothing changed) for a micro-batch that needs
+    kernel's), `events` / `stats` / `scores` (the detector's), `publish` (the rows to publish
+    in ``publish[:count]``). Returns (count, whether the detector has any event: 0 or 1, how
+    many rows the kernel refused), or `REFUSED` (nothing changed) for a micro-batch that needs
     the general path."""
     K = slots.shape[0]
     order[:] = np.argsort(slots)
     for i in range(K):
         s = slots[order[i]]
         if i > 0 and s == slots[order[i - 1]]:
-            return NOT_THIS_PATH
+            return REFUSED
         if awaiting_x0[s] or configs[s, CFG_SAFEGUARDS] == 0.0:
-            return NOT_THIS_PATH
-        if last_seq[s] != _NO_SEQ and seq[order[i]] != last_seq[s] + 1:
-            return NOT_THIS_PATH
+            return REFUSED
+        if last_seq[s] != NO_SEQ and seq[order[i]] != last_seq[s] + 1:
+            return REFUSED
     run_slots = np.empty(K, dtype=np.int64)
     Ys = np.empty((K, n))
     Psis = np.empty((K, n, p))
@@ -167,13 +167,11 @@ def step_singles(  # pragma: no cover - compiled
             theta_hat[i, j] = outs[i, o_th + j]
     _drift._update_rows(n, p, drift_states, drift_configs, run_slots, ok, innov, gamma, gain,
                         Psis, theta_hat, seq_f, t_s, events, stats, scores)
-    publish[K] = 0
+    any_event = 0
     for i in range(K):
         if events[i] != 0:
-            publish[K] = 1
-            break
-    publish[K + 1] = refused
-    return count
+            any_event = 1
+    return count, any_event, refused
 
 
 def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
@@ -193,43 +191,28 @@ def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
     flags = [np.zeros(cap, dtype=np.bool_) for _ in range(4)]  # awaiting_x0 … dirty
     step_singles(
         n, p, np.array([slot], dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1),
-        np.zeros((1, n)), np.zeros((1, n, p)), np.full(cap, _NO_SEQ, dtype=np.int64),
+        np.zeros((1, n)), np.zeros((1, n, p)), np.full(cap, NO_SEQ, dtype=np.int64),
         flags[0], flags[1], np.zeros(cap, dtype=np.int64), np.ones(cap, dtype=np.int64),
         np.zeros(cap), np.zeros(cap), np.zeros((cap, n)), flags[2], np.zeros((cap, p)),
         np.zeros((cap, p)), np.zeros((cap, n)), np.zeros(cap), np.zeros(cap), flags[3],
         arrays.offsets, arrays.states, arrays.configs, arrays.stream_columns,
         arrays.scratch, arrays.stream_starts, drift_states, drift_configs, 0.0,
         np.empty(1, dtype=np.int64), np.empty((1, arrays.stream_columns.shape[0])),
-        np.empty(1, dtype=np.int64), np.empty(3, dtype=np.int64),
+        np.empty(1, dtype=np.int64), np.empty(1, dtype=np.int64),
         np.empty(1, dtype=np.int64), np.empty(1), np.empty((1, p)))
 
 
 @nb.njit(cache=True, error_model="numpy", nogil=True)
 def _decode_rows(  # pragma: no cover - compiled
-    matrix: np.ndarray, plans: np.ndarray, windows: np.ndarray, widths: np.ndarray,
+    matrix: np.ndarray, plans: np.ndarray, fixed: np.ndarray, widths: np.ndarray,
     seq: np.ndarray, t: np.ndarray, y: np.ndarray, u: np.ndarray, psi: np.ndarray,
     t_bytes: np.ndarray, y_bytes: np.ndarray, u_bytes: np.ndarray, psi_bytes: np.ndarray,
     has_u: np.ndarray, has_psi: np.ndarray, ok: np.ndarray,
 ) -> None:
     """`decode_samples` of payloads of one length, the rows of `matrix` (see
-    `codec.CanonicalPlans` for `plans`, `windows`, `widths`): each row's verdict and values,
+    `codec.CanonicalPlans` for `plans`, `fixed`, `widths`): each row's verdict and values,
     the uniformity rule included. The value columns `t` (K,), `y` (K, n), `u` (K, m), `psi`
     (K, n·p) come with their bytes as (K, 8·k) uint8 views, which are written."""
-    # The fixed bytes of each plan, one (position, mask, want) entry per byte a window masks.
-    fixed = np.zeros((windows.shape[0] * 8, 3), dtype=np.int64)
-    starts = np.zeros(plans.shape[0] + 1, dtype=np.int64)
-    count = 0
-    for q in range(plans.shape[0]):
-        starts[q] = count
-        for w in range(plans[q, 5], plans[q, 6]):
-            for k in range(8):
-                mask = (windows[w, 2] >> np.uint64(8 * k)) & np.uint64(0xFF)
-                if mask:
-                    fixed[count, 0] = windows[w, 0] + k
-                    fixed[count, 1] = mask
-                    fixed[count, 2] = (windows[w, 1] >> np.uint64(8 * k)) & np.uint64(0xFF)
-                    count += 1
-        starts[q + 1] = count
     n_y, n_u, n_psi = y_bytes.shape[1], u_bytes.shape[1], psi_bytes.shape[1]
     for r in range(matrix.shape[0]):
         row = matrix[r]
@@ -244,7 +227,7 @@ def _decode_rows(  # pragma: no cover - compiled
         if plan < 0:
             continue
         good = True
-        for f in range(starts[plan], starts[plan + 1]):
+        for f in range(plans[plan, 5], plans[plan, 6]):
             if row[fixed[f, 0]] & fixed[f, 1] != fixed[f, 2]:
                 good = False
                 break
@@ -322,7 +305,7 @@ def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> Canonical
         (count, n * p))
     has_u, has_psi, ok = (np.empty(count, dtype=np.bool_) for _ in range(3))
     matrix = np.frombuffer(b"".join(payloads), np.uint8).reshape(count, length)
-    _decode_rows(matrix, arrays.plans, arrays.windows, arrays.widths, seq, t, y, u, psi,
+    _decode_rows(matrix, arrays.plans, arrays.fixed, arrays.widths, seq, t, y, u, psi,
                  t.view(np.uint8).reshape(count, 8), y.view(np.uint8), u.view(np.uint8),
                  psi.view(np.uint8), has_u, has_psi, ok)
     return CanonicalSamples(ok, seq, t, y, u if has_u.any() else None,

@@ -19,19 +19,21 @@ from schemas.codec import MSGPACK_ENCODING, encode
 from schemas.messages import PlantSpec, Sample
 from service import _fleet
 from service._fleet import Fleet, IngestResult
+from service._singles import REFUSED
 
 
-def _taken(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """What each call of the compiled path returned (-1: refused)."""
-    returned: list[int] = []
+def _refusals(monkeypatch: pytest.MonkeyPatch) -> list[bool]:
+    """For each call of the compiled path, whether it refused the micro-batch."""
+    refused: list[bool] = []
     compiled = _fleet.step_singles
 
-    def spy(*args: Any) -> int:
-        returned.append(compiled(*args))
-        return returned[-1]
+    def spy(*args: Any) -> tuple[int, int, int]:
+        outcome: tuple[int, int, int] = compiled(*args)
+        refused.append(outcome == REFUSED)
+        return outcome
 
     monkeypatch.setattr(_fleet, "step_singles", spy)
-    return returned
+    return refused
 
 
 def _pair(plants: Sequence[tuple[str, PlantSpec]]) -> tuple[Fleet, Fleet]:
@@ -78,7 +80,7 @@ def test_device_samples_rate_limits_and_refused_micro_batches(
     """40 device-Ψ plants, half of them rate-limited, in micro-batches of 13 single samples;
     some micro-batches carry what only the general path handles (a duplicate, a gap, a plant
     twice), one a Ψ the kernel refuses."""
-    taken = _taken(monkeypatch)
+    refused = _refusals(monkeypatch)
     streams = [device_stream(f"d{i:02d}", seed=700 + i, n_samples=40) for i in range(40)]
     specs = [psi_spec(every=2 + i % 3, rate=30.0 if i % 2 else None) for i in range(40)]
     compiled, general = _pair([(s.plant_id, spec) for s, spec in zip(streams, specs,
@@ -105,8 +107,8 @@ def test_device_samples_rate_limits_and_refused_micro_batches(
     assert sum(o[4] for o in outcomes) == 19  # d05's samples 21 … 39, refused
     assert {pid for o in outcomes for pid, _, _ in o[6]} == {"d01", "d05", "d07"}
     assert any(o[5] for o in outcomes)
-    assert 9 <= taken.count(-1) <= 40
-    assert len(taken) - taken.count(-1) >= 80
+    assert 9 <= refused.count(True) <= 40
+    assert refused.count(False) >= 80
     _same_plants(compiled, general, [s.plant_id for s in streams])
 
 
@@ -116,7 +118,7 @@ def test_library_plants_with_inputs_drift_alarm_and_first_measurement(
     measurement, which the compiled path leaves to the general one), one sample of each per
     micro-batch: the alarm, its action on the observer and its cleared follow-up come the
     same way."""
-    taken = _taken(monkeypatch)
+    refused = _refusals(monkeypatch)
     plants = simulated_fleet("drifting_msd", 4, seed=3, noise_std=0.05, duration_s=4.0)
     assert all(plant.t_change is not None for plant in plants)
     compiled, general = _pair([(plant.plant_id, plant.spec()) for plant in plants])
@@ -133,9 +135,9 @@ def test_library_plants_with_inputs_drift_alarm_and_first_measurement(
         for k in range(plants[0].n_samples)))
     alerts = [alert for o in outcomes for alert in o[7]]
     assert len(alerts) >= 2 * len(plants)  # each plant's alarm and its clearing
-    assert taken[0] == -1  # the first samples: x0 from them, the general path
-    assert taken.count(-1) == 1
-    assert len(taken) == plants[0].n_samples
+    assert refused[0]  # the first samples: x0 from them, the general path
+    assert refused.count(True) == 1
+    assert len(refused) == plants[0].n_samples
     _same_plants(compiled, general, [plant.plant_id for plant in plants])
 
 
