@@ -58,14 +58,17 @@ What is measured, per device mode:
    service, the devices and the subscriber used while the publisher paced (cores, from
    /proc: the service's Python threads apart from Zenoh's), since all of them share this
    machine's cores: the typical phase's figures are a row of the table.
-4'. Latency floor (declared publishers, after the service has stopped): the same publisher
-   program, pacing and ParamUpdate subscriber through a raw zenoh-python relay (role
-   ``raw-relay``: a router whose wildcard subscriber feeds a FIFO channel, a worker thread that
-   answers every 10th sample of a plant with a ParamUpdate carrying that sample's t, put from
-   a client session on the router, as the service does) at the rate of the service's phases,
-   as many phases, the median likewise (with the relay's CPU and the devices').
-   No target: it shows how much of the latency is Zenoh, a Python thread and the machine at
-   that moment, and how much is the service.
+4'. Latency floor (declared publishers): each service phase is followed at once by a phase
+   of the same publisher program, pacing and ParamUpdate subscriber through a raw
+   zenoh-python relay (role ``raw-relay``: a router whose wildcard subscriber feeds a FIFO
+   channel, a worker thread that answers every 10th sample of a plant with a ParamUpdate
+   carrying that sample's t, put from a client session on the router, as the service does),
+   with devices and a subscriber of its own, at the same rate, the median likewise (with the
+   relay's CPU and the devices'). Phase by phase, so that each pair meets the machine in the
+   same moment (run minutes after the service's phases, the floor's p99 had measured
+   3.8–12.8 ms in one run and 20–51 ms in another). The idle side of a pair costs nothing
+   but memory. No target: it shows how much of the latency is Zenoh, a Python thread and
+   the machine at that moment, and how much is the service.
 
 Independent of the mode (measured with no device connected):
 
@@ -115,7 +118,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -161,6 +164,15 @@ from schemas.messages import PlantSpec
 TARGETS: Final = {"ratio": 0.5, "batch": 1_000_000.0, "p99_ms": 10.0, "get_ratio": 2.0,
                   "bytes_per_plant": 3000.0}
 K_BATCH: Final = 100
+
+
+class _Floor(NamedTuple):
+    """The raw relay's processes for the latency's floor, and its plants' next seq."""
+
+    relay: Child
+    pub: Child
+    params: Child
+    seq: np.ndarray
 
 
 @dataclass
@@ -229,7 +241,7 @@ def mode_rows(report: Report, mode: Mode, spec: bool) -> None:
                    s["p99"] <= TARGETS["p99_ms"], figure=figure, wynda=measured, peers=floor,
                    value=s["p99"] * 1e-3, limit=TARGETS["p99_ms"] * 1e-3)
         if floor:
-            report.row("  raw Zenoh relay, same devices and rate (the floor)",
+            report.row("  raw Zenoh relay, same devices and rate, phase by phase (floor)",
                        floor["raw Zenoh relay"], json=False)
         if lat.cpu:  # the machine's share: how close to saturation that phase ran
             figure = "  CPU during that latency phase, cores"
@@ -343,23 +355,25 @@ class Bench:
                   f"gaps {b.gaps}", flush=True)
             svc.settle(self.args.run_timeout)
 
-    def latency(self, svc: ServiceProcess, pub: Child, params: Child, mode: Mode) -> None:
+    def latency(self, svc: ServiceProcess, pub: Child, params: Child, mode: Mode,
+                floor: _Floor | None = None) -> None:
+        """The mode's paced phases at half its single rate; with `floor`, each followed at
+        once by a phase of the raw relay at the same rate (the floor of that moment)."""
         if not stagger(svc, pub, self.next_seq, self.args.run_timeout):
             print("  the stagger samples did not settle", flush=True)
         rate = 0.5 * mode.single_rate
-        for phase in range(self.args.latency_phases):
+        phases = self.args.latency_phases
+        for phase in range(phases):
             lat = latency_run(svc, pub, params, self.next_seq, rate, self.args.latency_s,
                               self.args.run_timeout)
             mode.latency.append(lat)
-            print(describe_latency(_phase_label(mode.name, phase, self.args.latency_phases),
-                                   lat), flush=True)
+            print(describe_latency(_phase_label(mode.name, phase, phases), lat), flush=True)
+            if floor is not None:
+                self.floor_phase(floor, mode, rate, _phase_label(mode.name, phase, phases))
 
-    def relay(self, mode: Mode, undeclared: bool) -> None:
-        """The latency phase's floor: the same devices and ParamUpdate subscriber through
-        the raw relay (`_service_roles.raw_relay`), at the rate of the mode's service phases,
-        as many of them."""
-        if not mode.latency:
-            return
+    def start_floor(self, undeclared: bool) -> _Floor:
+        """The latency's floor: the raw relay (`_service_roles.raw_relay`), a devices process
+        and a ParamUpdate subscriber of its own, ready for `floor_phase`."""
         every = PlantSpec(n_states=N_STATES, n_params=N_PARAMS, dt=DT).publish.every
         ep = endpoint()
         relay = self.child("raw-relay", "raw-relay", "--listen", ep, "--every", str(every))
@@ -367,20 +381,20 @@ class Bench:
         pub, _ = self.pub("relay-pub", ep, undeclared)
         params = self.child("relay-params", "params-sub", "--connect", ep)
         params.wait("ready", 60.0)
-        seq = self.next_seq.copy()
-        for phase in range(len(mode.latency)):
-            lat = relay_run(relay, pub, params, seq, mode.latency[0].asked,
-                            self.args.latency_s)
-            mode.relay.append(lat)
-            s = lat.summary
-            figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
-                       f"max {s['max']:.1f} ms; ") if "p99" in s else ""
-            label = _phase_label(mode.name, phase, len(mode.latency))
-            print(f"latency, raw Zenoh relay ({label}): {figures}paced "
-                  f"{_k(lat.sent_rate)}/s for {lat.seconds:.1f} s, {s['used']:,} ParamUpdates"
-                  f"{describe_cpu(lat.cpu)}", flush=True)
-        for child in (params, pub, relay):
-            child.stop()
+        return _Floor(relay, pub, params, np.full(self.P, SEQ0, dtype=np.int64))
+
+    def floor_phase(self, floor: _Floor, mode: Mode, rate: float, label: str) -> None:
+        """One paced phase through the raw relay, the same devices program and rate as the
+        service phase just before it."""
+        lat = relay_run(floor.relay, floor.pub, floor.params, floor.seq, rate,
+                        self.args.latency_s)
+        mode.relay.append(lat)
+        s = lat.summary
+        figures = (f"p50 {s['p50']:.2f} ms, p90 {s['p90']:.2f} ms, p99 {s['p99']:.2f} ms, "
+                   f"max {s['max']:.1f} ms; ") if "p99" in s else ""
+        print(f"latency, raw Zenoh relay ({label}): {figures}paced {_k(lat.sent_rate)}/s for "
+              f"{lat.seconds:.1f} s, {s['used']:,} ParamUpdates{describe_cpu(lat.cpu)}",
+              flush=True)
 
     def model_gets(self, svc: ServiceProcess) -> tuple[float, float, dict[str, Any]]:
         assert svc.session is not None
@@ -501,7 +515,10 @@ class Bench:
         print(f"declared {P:,} publishers on the service in {declared.declare_s:.1f} s",
               flush=True)
         self.single(svc, pub, declared, False, args.repeats, self.per_plant, 0.02)
-        self.latency(svc, pub, params, declared)
+        floor = self.start_floor(undeclared=False)
+        self.latency(svc, pub, params, declared, floor)
+        for child in (floor.params, floor.pub, floor.relay):
+            child.stop()
         self.batches(svc, pub, declared, max(1, args.repeats - 1), args.batches, 0.02)
         pub.stop()
         params.stop()
@@ -510,8 +527,6 @@ class Bench:
         svc.stop()
         findings = log_findings(svc.log_path)
 
-        # 4'. the latency's floor, with the service stopped
-        self.relay(declared, undeclared=False)
 
         # --- table ---------------------------------------------------------------------------
         mode_rows(report, declared, spec=True)
