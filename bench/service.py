@@ -527,7 +527,6 @@ class Bench:
         svc.stop()
         findings = log_findings(svc.log_path)
 
-
         # --- table ---------------------------------------------------------------------------
         mode_rows(report, declared, spec=True)
         mode_rows(report, undeclared, spec=False)
