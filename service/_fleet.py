@@ -1258,7 +1258,7 @@ class Fleet:
             return
         if not expiring and self._apply_singles(group, rows, result, now):
             return
-        n, p = group.n, group.p
+        n = group.n
         counts = np.asarray(rows.counts, dtype=np.int64)
         message_slots = np.asarray(rows.slots, dtype=np.int64)  # each message's plant
         slots = np.repeat(message_slots, counts)
@@ -1378,9 +1378,7 @@ class Fleet:
 
         t = gather(rows.t)
         Y = gather(rows.y).reshape(-1, n)
-        U = self._inputs(rows, gather)
-        Psi, psi_known = self._device_psi(rows, n, p, source.shape[0], gather)
-        self._library_psi(group, slots, Y, U, Psi, psi_known)
+        Psi = self._psi(group, rows, slots, Y, source.shape[0], gather)
         self._first_measurements(group, slots, Y)
         # (every array built here, in the checked forms: the bank's checks are skipped)
         step = group.bank.step_runs_unchecked(slots, Y, Psi, runs, parts)
@@ -1438,12 +1436,7 @@ class Fleet:
 
         slots = np.asarray(rows.slots, dtype=np.int64)
         seq, t, Y = whole(rows.seq), whole(rows.t), whole(rows.y).reshape(K, n)
-        if all(part is not None for part in rows.psi):  # (the device sent every Ψ)
-            Psi = whole(cast("list[np.ndarray]", rows.psi)).reshape(K, n, p)
-        else:
-            Psi, psi_known = self._device_psi(rows, n, p, K, whole)
-            self._library_psi(group, slots, Y, self._inputs(rows, whole), Psi, psi_known)
-            Psi = _plain(Psi)
+        Psi = _plain(self._psi(group, rows, slots, Y, K, whole))
         bank, drift = group.bank, group.drift
         arrays = bank.kernel_arrays()
         drift_states, drift_configs = drift.kernel_arrays()
@@ -1511,23 +1504,24 @@ class Fleet:
         self.dirty.add(plant.plant_id)
         out.alerts.append((plant.plant_id, plant.format, codec.encode(alert, plant.format)))
 
-    @staticmethod
-    def _device_psi(rows: _Rows, n: int, p: int, m: int,
-                    gather: Callable[[list[np.ndarray]], np.ndarray]
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Ψ of the m rows `gather` picks from the columns' parts where the device sent it,
-        and which rows those are (the others are filled from the plant's library)."""
-        if all(part is None for part in rows.psi):
-            return np.empty((m, n, p)), np.zeros(m, dtype=bool)
+    def _psi(self, group: _Group, rows: _Rows, slots: np.ndarray, Y: np.ndarray, m: int,
+             gather: Callable[[list[np.ndarray]], np.ndarray]) -> np.ndarray:
+        """Ψ of the m rows `gather` picks from the columns' parts: the device's where it sent
+        one, the plant's library's (`_library_psi`) for the others. When every device sent Ψ
+        (the usual micro-batch) that is all: no library pass, no inputs gathered."""
+        n, p = group.n, group.p
         if all(part is not None for part in rows.psi):
-            return (gather(cast("list[np.ndarray]", rows.psi)).reshape(-1, n, p),
-                    np.ones(m, dtype=bool))
-        sizes = [int(seq.shape[0]) for seq in rows.seq]
-        Psi = gather([part if part is not None else np.zeros((k, n, p))
-                      for part, k in zip(rows.psi, sizes, strict=True)])
-        known = gather([np.full(k, part is not None)
-                        for part, k in zip(rows.psi, sizes, strict=True)])
-        return Psi.reshape(-1, n, p), known
+            return gather(cast("list[np.ndarray]", rows.psi)).reshape(m, n, p)
+        if all(part is None for part in rows.psi):
+            Psi, known = np.empty((m, n, p)), np.zeros(m, dtype=bool)
+        else:
+            sizes = [int(seq.shape[0]) for seq in rows.seq]
+            Psi = gather([part if part is not None else np.zeros((k, n, p))
+                          for part, k in zip(rows.psi, sizes, strict=True)]).reshape(m, n, p)
+            known = gather([np.full(k, part is not None)
+                            for part, k in zip(rows.psi, sizes, strict=True)])
+        self._library_psi(group, slots, Y, self._inputs(rows, gather), Psi, known)
+        return Psi
 
     @staticmethod
     def _inputs(rows: _Rows, gather: Callable[[list[np.ndarray]], np.ndarray]
