@@ -685,7 +685,8 @@ def _param_rows(count: int, heads: list[bytes], epoch: npt.NDArray[np.uint64],
     varies in length; rows that share it (usually all) are completed in one matrix too, the
     few others one by one. Fewer than `_SMALL_GROUP` rows are joined from their parts one by
     one: the matrices' ≈ 40 numpy calls are most of a handful of rows' cost (a micro-batch at a
-    moderate load publishes a few updates: 7 rows, 120 → 25 µs)."""
+    moderate load publishes a few updates: `encode_param_updates` of 7 rows 190–247 → 60–78 µs,
+    paired in one process)."""
     if count < _SMALL_GROUP:
         return _param_joined(count, heads, epoch, seq, t, vectors, nis)
     blocks = [(_T_KEY, t.astype(">f8").view(np.uint8).reshape(count, 8))]
