@@ -111,7 +111,7 @@ _WRITE_REST: Final = 4.0  # the writer rests this many times as long as a slice 
 _WRITES_AHEAD: Final = 4  # the worker encodes no further while this many jobs wait to be written
 # The worker encodes a periodic checkpoint between micro-batches (see `_encode_budget`), in
 # steps of _ENCODE_STEP plants, paced to end within _ENCODE_SPREAD of the snapshot interval
-# (a 10⁴-plant checkpoint is ≈ 0.25 s of encoding); _ENCODE_COST_S per plant is the first
+# (a 10⁴-plant checkpoint is ≈ 0.17 s of encoding); _ENCODE_COST_S per plant is the first
 # guess of that cost, then measured. A step runs only while the worker's encoding credit (what
 # the loops' budgets added, less what steps spent, at most _ENCODE_CREDIT_MAX) is positive.
 _ENCODE_STEP: Final = 32
@@ -830,7 +830,7 @@ class WyndaService:
         time, each step's time taken off the credit; hand the writer a transaction's worth
         (`_WRITE_SLICE` plants) at a time.
 
-        Why a credit: a step (≈ 0.7 ms in process) is longer than most loops' budget
+        Why a credit: a step (≈ 0.5 ms in process) is longer than most loops' budget
         (≈ 0.06 ms at 42k samples/s), and a step in every loop would run the checkpoint at the
         pace of the loop, not of its budget: the worker then spent half its time encoding
         for half a second, the latency tail of every checkpoint. With the credit, a step
@@ -843,7 +843,7 @@ class WyndaService:
         10⁴ plants for the second it took). Each plant is saved as it was at its piece's
         copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
-        Encoding is Python work under the GIL (≈ 21 µs a plant in steps of 32, measured in
+        Encoding is Python work under the GIL (≈ 16 µs a plant in steps of 32, measured in
         process; rows made from columns, `Checkpoint.encoded`). On the writer thread it
         competed with the worker for the GIL: every time the worker released it (a compiled
         kernel, a Zenoh put) it waited up to a switch interval to get it back, so a

@@ -500,7 +500,7 @@ class _GroupCopy:
                        group.duplicates[:upto].copy(), group.gaps[:upto].copy(),
                        group.awaiting_x0[:upto].copy())
         rows = np.asarray(slots, dtype=np.int64)  # (indexing with an array copies)
-        return cls(group.bank.take(slots), group.drift.take(slots), group.last_seq[rows],
+        return cls(group.bank.take(rows), group.drift.take(rows), group.last_seq[rows],
                    group.applied[rows], group.duplicates[rows], group.gaps[rows],
                    group.awaiting_x0[rows])
 

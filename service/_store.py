@@ -37,7 +37,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, Self
+from typing import Any, Final, Self, cast
 
 import msgpack
 import numpy as np
@@ -140,6 +140,19 @@ def _check_int(value: object, name: str) -> int:
     return value
 
 
+def _check_ints(values: Sequence[object], name: str) -> None:
+    """`_check_int` of each of `values`: at C speed when all are in range (a checkpoint
+    checks seven a plant), value by value to name the first that is not."""
+    if not values:
+        return
+    if set(map(type, values)) == {int}:
+        ints = cast("Sequence[int]", values)
+        if min(ints) >= 0 and max(ints) <= _MAX_INT:
+            return
+    for value in values:
+        _check_int(value, name)
+
+
 def _checked_counters(counters: object) -> dict[str, int]:
     if not isinstance(counters, Mapping):
         raise InvalidArgumentError("counters", "a mapping of str to int",
@@ -205,40 +218,125 @@ def pack_columns(template: Mapping[str, Any], count: int) -> list[bytes]:
     differ only in their values, which sit at the same offsets in every blob. So the
     template is packed once into constant bytes and value columns, and the values are
     written into a (count, length) byte matrix, column by column.
+
+    Why a plan per structure (`_Plan`, cached by `_structure`): the service packs a few
+    plants at a time (a checkpoint step, `service._app`), and packing the template's keys and
+    constants anew, segment by segment, was ≈ 0.15 ms of each call whatever its row count:
+    most of a step of 8 plants. A fleet has a few structures (one per shape, variant and
+    detector configuration), so the constant bytes are laid out once and each call writes
+    only its value columns.
     """
     packer = msgpack.Packer(default=_pack_default, use_bin_type=True)
-    segments: list[bytes | np.ndarray] = []
-    _template_segments(packer, template, count, segments)
-    width = sum(len(seg) if isinstance(seg, bytes) else seg.shape[1] for seg in segments)
+    leaves: list[np.ndarray] = []
+    structure = _structure(packer, template, count, leaves)
+    plan = _PLANS.get(structure)
+    if plan is None:
+        plan = _Plan.of(packer, template, count)
+        if len(_PLANS) < _MAX_PLANS:
+            _PLANS[structure] = plan
+    width = plan.blank.shape[0]
     matrix = np.empty((count, width), dtype=np.uint8)
-    at = 0
-    for seg in segments:
-        size = len(seg) if isinstance(seg, bytes) else seg.shape[1]
-        matrix[:, at : at + size] = np.frombuffer(seg, np.uint8) if isinstance(
-            seg, bytes) else seg
-        at += size
+    matrix[:] = plan.blank
+    for start, leaf in zip(plan.starts, leaves, strict=True):
+        column = _leaf_bytes(leaf, count)
+        matrix[:, start : start + column.shape[1]] = column
     data = matrix.tobytes()
     return [data[i * width : (i + 1) * width] for i in range(count)]
+
+
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """How `pack_columns` lays out the blobs of one template structure: `blank`, a blob with
+    zeros where the values go, and `starts`, where each value column (the template's arrays,
+    in order) begins in it."""
+
+    blank: np.ndarray
+    starts: tuple[int, ...]
+
+    @classmethod
+    def of(cls, packer: msgpack.Packer, template: Mapping[str, Any], count: int) -> _Plan:
+        segments: list[bytes | np.ndarray] = []
+        _template_segments(packer, template, count, segments)
+        parts: list[bytes] = []
+        starts: list[int] = []
+        at = 0
+        for segment in segments:
+            if isinstance(segment, bytes):
+                parts.append(segment)
+                at += len(segment)
+            else:
+                starts.append(at)
+                parts.append(bytes(segment.shape[1]))
+                at += segment.shape[1]
+        return cls(np.frombuffer(b"".join(parts), dtype=np.uint8), tuple(starts))
+
+
+# `pack_columns`' plans by template structure (`_structure`); bounded, as a cache whose keys
+# come from data must be.
+_PLANS: dict[tuple[object, ...], _Plan] = {}
+_MAX_PLANS: Final = 256
+# Constants whose value and type alone say how they pack (a float does not: -0.0 == 0.0).
+_PLAIN_CONSTANTS: Final = frozenset({str, int, bool, type(None)})
+
+
+def _structure(packer: msgpack.Packer, template: Mapping[str, Any], count: int,
+               leaves: list[np.ndarray]) -> tuple[object, ...]:
+    """What the bytes of `template`'s blobs depend on but its arrays' values, as a hashable
+    key: its keys, its constants as packed, and each array's kind and row shape (appended to
+    `leaves`, in the order `_template_segments` packs them)."""
+    tokens: list[object] = []
+
+    def walk(value: object) -> None:
+        if isinstance(value, np.ndarray):
+            _check_leaf(value, count)
+            leaves.append(value)
+            tokens.append((value.dtype == np.bool_, value.shape[1:]))
+        elif type(value) is dict:
+            tokens.append(len(value))
+            for key, item in value.items():
+                if not isinstance(key, str):
+                    raise InvalidArgumentError("template", "str keys", _short(key))
+                tokens.append(key)
+                walk(item)
+        elif type(value) in _PLAIN_CONSTANTS:  # (its type too: 1, 1.0 and True are equal)
+            tokens.append((type(value), value))
+        else:  # a float (-0.0 == 0.0, nan != nan), a list, ...: as packed
+            tokens.append(packer.pack(value))
+
+    walk(template)
+    return tuple(tokens)
+
+
+def _check_leaf(value: np.ndarray, count: int) -> None:
+    if value.shape[:1] != (count,) or (value.dtype.kind != "f" and not (
+            value.dtype == np.bool_ and value.ndim == 1)):
+        raise InvalidArgumentError("template", f"float (or 1-D bool) columns of {count} rows",
+                                   f"{value.dtype} of shape {value.shape}")
+
+
+def _leaf_bytes(value: np.ndarray, count: int) -> np.ndarray:
+    """A template array's values as they appear in the blobs, a (count, k) uint8 matrix: a
+    bool as msgpack's true/false, a float as msgpack's float 64 (big-endian, after its 0xcb
+    marker), an array's elements little-endian (after its ext header)."""
+    if value.dtype == np.bool_:
+        return np.where(value, 0xC3, 0xC2).astype(np.uint8)[:, None]
+    if value.ndim == 1:
+        return value.astype(">f8").view(np.uint8).reshape(count, 8)
+    return value.astype("<f8").reshape(count, -1).view(np.uint8)
 
 
 def _template_segments(packer: msgpack.Packer, value: object, count: int,
                        out: list[bytes | np.ndarray]) -> None:
     """Append `value`'s packed form to `out`: constant bytes, or (count, k) uint8 columns."""
     if isinstance(value, np.ndarray):
-        if value.shape[:1] != (count,) or (value.dtype.kind != "f" and not (
-                value.dtype == np.bool_ and value.ndim == 1)):
-            raise InvalidArgumentError("template", f"float (or 1-D bool) columns of {count} rows",
-                                       f"{value.dtype} of shape {value.shape}")
-        if value.dtype == np.bool_:
-            out.append(np.where(value, 0xC3, 0xC2).astype(np.uint8)[:, None])
-        elif value.ndim == 1:  # msgpack float 64: 0xcb, then big-endian
-            out.append(b"\xcb")
-            out.append(value.astype(">f8").view(np.uint8).reshape(count, 8))
-        else:  # an array ext: its header is the same for every row
-            data = value.astype("<f8").reshape(count, -1)
-            blank = _pack_default(np.zeros(value.shape[1:]))
-            out.append(packer.pack(blank)[: -8 * data.shape[1]])
-            out.append(data.view(np.uint8))
+        _check_leaf(value, count)
+        if value.dtype != np.bool_:
+            if value.ndim == 1:
+                out.append(b"\xcb")
+            else:  # an array ext: its header is the same for every row
+                header = packer.pack(_pack_default(np.zeros(value.shape[1:])))
+                out.append(header[: len(header) - 8 * math.prod(value.shape[1:])])
+        out.append(_leaf_bytes(value, count))
     elif type(value) is dict:
         out.append(packer.pack_map_header(len(value)))
         for key, item in value.items():
@@ -635,11 +733,8 @@ class Store:
         for name in names:
             _check_counter_name(name)
         for name in ("epochs", *(f"counters.{name}" for name in names)):
-            for value in columns[name]:
-                _check_int(value, name)
-        for last_seq in last_seqs:
-            if last_seq is not None:
-                _check_int(last_seq, "last_seqs")
+            _check_ints(columns[name], name)
+        _check_ints([seq for seq in last_seqs if seq is not None], "last_seqs")
         for fmt in set(formats):
             if fmt not in _FORMATS:
                 raise InvalidArgumentError("formats", "'msgpack' or 'json'", _short(fmt))

@@ -549,6 +549,39 @@ def test_pack_columns_packs_each_row_as_the_store_does() -> None:
         pack_columns({"k": np.zeros(count + 1)}, count)
 
 
+def test_pack_columns_lays_out_each_structure_apart() -> None:
+    """pack_columns keeps one layout per template structure: templates that differ only in
+    a constant (a string, an int where a bool was, -0.0 where 0.0 was, a list's items), or in
+    an array's kind or row shape, each get their own bytes, every call (the second call of
+    each uses the layout the first one kept)."""
+    rng = np.random.default_rng(11)
+    count = 4
+    variants: list[dict[str, Any]] = [
+        {"tag": "a", "flag": True, "zero": 0.0, "list": [1], "v": rng.normal(size=count)},
+        {"tag": "b", "flag": True, "zero": 0.0, "list": [1], "v": rng.normal(size=count)},
+        {"tag": "a", "flag": 1, "zero": 0.0, "list": [1], "v": rng.normal(size=count)},
+        {"tag": "a", "flag": True, "zero": -0.0, "list": [1], "v": rng.normal(size=count)},
+        {"tag": "a", "flag": True, "zero": 0.0, "list": [2], "v": rng.normal(size=count)},
+        {"tag": "a", "flag": True, "zero": 0.0, "list": [1], "v": rng.random(count) > 0.5},
+        {"tag": "a", "flag": True, "zero": 0.0, "list": [1], "v": rng.normal(size=(count, 2))},
+        {"tag": "a", "flag": True, "zero": 0.0, "list": [1], "v": rng.normal(size=(count, 3))},
+    ]
+
+    def row(value: Any, i: int) -> Any:
+        if isinstance(value, np.ndarray):
+            item = value[i]
+            return item if value.ndim > 1 else bool(item) if value.dtype == bool else float(item)
+        return value
+
+    for _ in range(2):
+        for template in variants:
+            blobs = pack_columns(template, count)
+            for i, blob in enumerate(blobs):
+                record = PlantRecord("p", PlantSpec(n_states=1, n_params=1, dt=0.1), 0, None, {},
+                                     {key: row(value, i) for key, value in template.items()})
+                assert blob == Store.encode([record]).rows[0][5], (template, i)
+
+
 def test_encode_columns_makes_the_rows_encode_makes() -> None:
     """encode_columns: row i is what encode makes of the PlantRecord of item i of each
     column (but the time saved), with a NULL last_seq and a drift blob or none; columns of

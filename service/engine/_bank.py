@@ -228,6 +228,20 @@ class ObserverBank:
             raise InvalidArgumentError(name, "an occupied slot of this bank", repr(slot))
         return int(slot)
 
+    def _occupied_rows(self, slots: Sequence[int] | np.ndarray) -> np.ndarray:
+        """`slots` as int64 rows, each an occupied slot (else InvalidArgumentError naming the
+        first that is not): an integer array checked as a whole, anything else slot by slot
+        (`_check_slot`: a bool, say, is no slot). Why: a checkpoint copies and snapshots a
+        few plants at a time, and a check a slot (≈ 1 µs) twice a plant was a tenth of it."""
+        if isinstance(slots, np.ndarray) and slots.ndim == 1 and slots.dtype.kind in "iu":
+            rows = slots.astype(np.int64, copy=False)
+            if not rows.size or (int(rows.min()) >= 0 and int(rows.max()) < self.capacity
+                                 and bool(self._occupied[rows].all())):
+                return rows
+        for i, slot in enumerate(slots):
+            self._check_slot(slot, f"slots[{i}]")
+        return np.asarray(slots, dtype=np.int64)
+
     def remove(self, slot: int) -> None:
         """Free a slot; its number may be reused by a later `add`."""
         slot = self._check_slot(slot)
@@ -250,9 +264,7 @@ class ObserverBank:
     def snapshot_columns(self, slots: np.ndarray) -> list[tuple[np.ndarray, dict[str, Any]]]:
         """`snapshot` of many slots as columns (`_observer.snapshot_columns`), one set per
         variant: (positions in `slots`, columns of those slots)."""
-        rows = np.asarray(slots, dtype=np.int64)
-        for i, slot in enumerate(rows.tolist()):
-            self._check_slot(slot, f"slots[{i}]")
+        rows = self._occupied_rows(slots)
         variants = self._configs[rows, CFG_VARIANT]
         out = []
         for variant in np.unique(variants).tolist():
@@ -310,9 +322,7 @@ class ObserverBank:
         Raises:
             InvalidArgumentError: a slot that is not occupied.
         """
-        for i, slot in enumerate(slots):
-            self._check_slot(slot, f"slots[{i}]")
-        rows = np.asarray(slots, dtype=np.int64)
+        rows = self._occupied_rows(slots)
         return self._twin(self._states[rows], self._configs[rows],
                           np.ones(rows.shape[0], dtype=bool), [])
 

@@ -611,6 +611,16 @@ class DriftBank:
             raise InvalidArgumentError("slot", f"an integer in [0, {self.capacity})", repr(slot))
         return int(slot)
 
+    def _slots(self, slots: Sequence[int] | np.ndarray) -> list[int]:
+        """Each of `slots` checked as `_slot`; an integer array as a whole (a checkpoint
+        takes a few plants at a time, and a check a slot was ≈ 1 µs each)."""
+        if isinstance(slots, np.ndarray) and slots.ndim == 1 and slots.dtype.kind in "iu":
+            rows = slots.astype(np.int64, copy=False)
+            if not rows.size or (int(rows.min()) >= 0 and int(rows.max()) < self.capacity):
+                chosen: list[int] = rows.tolist()
+                return chosen
+        return [self._slot(slot) for slot in slots]
+
     def _reset_row(self, slot: int) -> None:
         self._states[slot] = 0.0
 
@@ -811,7 +821,7 @@ class DriftBank:
     def take(self, slots: Sequence[int] | np.ndarray) -> DriftBank:
         """An independent bank of the detectors in `slots` only: its slot i holds a copy of
         slot ``slots[i]`` (a checkpoint of a few plants copies their rows, not the bank)."""
-        chosen = [self._slot(slot) for slot in slots]
+        chosen = self._slots(slots)
         rows = np.asarray(chosen, dtype=np.int64)
         return self._twin(self._states[rows], self._cfgs[rows],
                           [self._configs[slot] for slot in chosen],
@@ -838,7 +848,7 @@ class DriftBank:
         """`snapshot` of many slots as columns (each array: the slots' values along its first
         axis), one set per configuration and kind of saved λθ: (positions in `slots`,
         columns of those slots)."""
-        rows = [self._slot(slot) for slot in np.asarray(slots).tolist()]
+        rows = self._slots(np.asarray(slots))
         sets: dict[tuple[DriftConfig | None, bool], list[int]] = {}
         for i, slot in enumerate(rows):
             key = (self._configs[slot], slot in self._saved_lambda)
