@@ -49,7 +49,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import ClassVar, Final, NamedTuple, cast
+from typing import Any, ClassVar, Final, NamedTuple, cast
 
 import msgpack
 import numpy as np
@@ -566,36 +566,51 @@ class Checkpoint:
         packed one by one, and the snapshot dictionaries built first cost as much again),
         and their rows are made from columns (`Store.encode_columns`, without a PlantRecord
         a plant). A plant with alerts kept goes through its PlantRecord, as `records`."""
-        rows: list[EncodedRow | None] = [None] * len(self.entries)
-        by_copy: dict[int, tuple[_GroupCopy, list[int]]] = {}
-        for i, entry in enumerate(self.entries):
+        entries = self.entries
+        first = entries[0].copy if entries else None
+        if all(entry.copy is first and not entry.alerts for entry in entries):
+            return _encode_together(entries)  # (a checkpoint step: one copy, no alerts)
+        rows: list[EncodedRow | None] = [None] * len(entries)
+        by_copy: dict[int, list[int]] = {}
+        for i, entry in enumerate(entries):
             if entry.alerts:
                 rows[i] = Store.encode([entry.record()]).rows[0]
             else:
-                by_copy.setdefault(id(entry.copy), (entry.copy, []))[1].append(i)
-        for copy, members in by_copy.values():
-            chosen = [self.entries[i] for i in members]
-            slots = np.asarray([entry.slot for entry in chosen], dtype=np.int64)
-            observers: list[bytes] = [b""] * len(members)
-            drifts: list[bytes | None] = [None] * len(members)
-            for where, columns in copy.bank.snapshot_columns(slots):
-                for at, blob in zip(where.tolist(), pack_columns(columns, where.shape[0]),
-                                    strict=True):
-                    observers[at] = blob
-            for where, columns in copy.drift.snapshot_columns(slots):
-                for at, blob in zip(where.tolist(), pack_columns(
-                        {"detector": columns, "alerts": []}, where.shape[0]), strict=True):
-                    drifts[at] = blob
-            last_seqs = [None if seq == NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
-            made = Store.encode_columns(
-                [entry.plant_id for entry in chosen],
-                [entry.spec_key.decode() for entry in chosen],
-                [entry.epoch for entry in chosen], last_seqs,
-                _counter_columns(copy, slots, [entry.rejected for entry in chosen]),
-                observers, [entry.format for entry in chosen], drifts)
+                by_copy.setdefault(id(entry.copy), []).append(i)
+        for members in by_copy.values():
+            made = _encode_together([entries[i] for i in members])
             for i, row in zip(members, made.rows, strict=True):
                 rows[i] = row
         return EncodedRecords([row for row in rows if row is not None])
+
+
+def _encode_together(chosen: list[_Entry]) -> EncodedRecords:
+    """`Checkpoint.encoded` of entries of one copy, none with alerts kept."""
+    if not chosen:
+        return EncodedRecords([])
+    copy = chosen[0].copy
+    slots = np.asarray([entry.slot for entry in chosen], dtype=np.int64)
+    observers = _packed(copy.bank.snapshot_columns(slots), len(chosen))
+    drifts = _packed([(where, {"detector": columns, "alerts": []})
+                      for where, columns in copy.drift.snapshot_columns(slots)], len(chosen))
+    last_seqs = [None if seq == NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
+    return Store.encode_columns(
+        [entry.plant_id for entry in chosen], [entry.spec_key.decode() for entry in chosen],
+        [entry.epoch for entry in chosen], last_seqs,
+        _counter_columns(copy, slots, [entry.rejected for entry in chosen]),
+        observers, [entry.format for entry in chosen], drifts)
+
+
+def _packed(sets: list[tuple[np.ndarray, dict[str, Any]]], count: int) -> list[bytes]:
+    """The blobs of `count` plants whose snapshot columns come in `sets` (positions, columns):
+    as `pack_columns` made them when one set holds them all, in order (the usual case)."""
+    if len(sets) == 1 and sets[0][0].shape[0] == count:
+        return pack_columns(sets[0][1], count)
+    blobs = [b""] * count
+    for where, columns in sets:
+        for at, blob in zip(where.tolist(), pack_columns(columns, where.shape[0]), strict=True):
+            blobs[at] = blob
+    return blobs
 
 
 def _plain(array: np.ndarray) -> np.ndarray:

@@ -266,6 +266,11 @@ class ObserverBank:
         variant: (positions in `slots`, columns of those slots)."""
         rows = self._occupied_rows(slots)
         variants = self._configs[rows, CFG_VARIANT]
+        if not rows.size:
+            return []
+        if (variants == variants[0]).all():  # (the usual case: one variant)
+            return [(np.arange(rows.shape[0]), snapshot_columns(
+                self._layout, self._states[rows], self._configs[rows]))]
         out = []
         for variant in np.unique(variants).tolist():
             where = np.flatnonzero(variants == variant)

@@ -231,6 +231,7 @@ class DriftConfig:
 
 
 _CONFIG_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(DriftConfig))
+_SHARED_CONFIGS = 256  # distinct DriftConfigs a DriftBank shares among its plants (`configure`)
 
 
 @dataclass(slots=True)
@@ -571,6 +572,11 @@ class DriftBank:
         self._states = np.zeros((capacity, self._size))
         self._cfgs = np.zeros((capacity, CONFIG_SIZE))
         self._configs: list[DriftConfig | None] = [None] * capacity
+        # One object per distinct config (the first _SHARED_CONFIGS of them): plants configured
+        # alike then hold the same DriftConfig, and a snapshot groups them by identity. Why:
+        # each plant's spec brings its own, equal one, and grouping 32 plants by value hashed
+        # every field of each (≈ 1.4 µs a plant, a tenth of a checkpoint step).
+        self._shared: dict[DriftConfig, DriftConfig] = {}
         self._saved_lambda: dict[int, float] = {}  # an all-zero row is a fresh detector
 
     @property
@@ -648,7 +654,9 @@ class DriftBank:
         row[_C_SELECT] = config.select_ratio
         row[_C_GATE] = config.gate
         self._cfgs[slot] = row
-        self._configs[slot] = config
+        self._configs[slot] = (self._shared.setdefault(config, config)
+                               if len(self._shared) < _SHARED_CONFIGS
+                               else self._shared.get(config, config))
 
     def config(self, slot: int) -> DriftConfig | None:
         return self._configs[self._slot(slot)]
@@ -834,6 +842,7 @@ class DriftBank:
         clone._n, clone._p, clone._size = self._n, self._p, self._size
         clone._states, clone._cfgs = states, cfgs
         clone._configs = configs  # DriftConfig is frozen: sharing is safe
+        clone._shared = self._shared
         clone._saved_lambda = saved_lambda
         return clone
 
@@ -849,14 +858,18 @@ class DriftBank:
         axis), one set per configuration and kind of saved λθ: (positions in `slots`,
         columns of those slots)."""
         rows = self._slots(np.asarray(slots))
-        sets: dict[tuple[DriftConfig | None, bool], list[int]] = {}
+        # (by identity: plants configured alike share one DriftConfig, see `configure`; two
+        # equal ones that do not are two sets, packed alike)
+        sets: dict[tuple[int, bool], list[int]] = {}
+        configs, saved_lambda = self._configs, self._saved_lambda
         for i, slot in enumerate(rows):
-            key = (self._configs[slot], slot in self._saved_lambda)
-            sets.setdefault(key, []).append(i)
+            sets.setdefault((id(configs[slot]), slot in saved_lambda), []).append(i)
         out = []
-        for (config, saved), members in sets.items():
+        all_rows = np.asarray(rows, dtype=np.int64)
+        for (_, saved), members in sets.items():
             where = np.asarray(members, dtype=np.int64)
-            chosen = np.asarray(rows, dtype=np.int64)[where]
+            chosen = all_rows[where]
+            config = configs[rows[members[0]]]
             state = np.zeros((chosen.shape[0], state_size(self._n, self._p)))
             state[:, : self._size] = self._states[chosen]
             out.append((where, {
