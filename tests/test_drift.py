@@ -415,3 +415,30 @@ def test_a_version_1_snapshot_is_restored(drift_traj: Trajectory) -> None:
     twin = DriftBank(fleet.n, fleet.p, capacity=1)
     twin.restore(0, old)
     assert plain(twin.snapshot(0)) == plain(current)
+
+
+def test_snapshot_columns_sets_plants_configured_alike_together() -> None:
+    """Plants given equal (but distinct) DriftConfigs share one set of snapshot columns, a
+    plant configured otherwise gets its own, and every set carries its own config; past the
+    configs a bank shares, equal ones may be apart but still snapshot the same."""
+    from service.engine._drift import _SHARED_CONFIGS
+
+    bank = DriftBank(2, 6, 8)
+    for slot in range(4):
+        bank.configure(slot, DriftConfig(threshold=5.0))
+    bank.configure(4, DriftConfig(threshold=6.0))
+    sets = bank.snapshot_columns(np.arange(5))
+    assert [where.tolist() for where, _ in sets] == [[0, 1, 2, 3], [4]]
+    assert [columns["config"]["threshold"] for _, columns in sets] == [5.0, 6.0]
+    assert bank.config(0) == bank.config(3) == DriftConfig(threshold=5.0)
+
+    crowded = DriftBank(2, 6, 2)
+    for i in range(_SHARED_CONFIGS):
+        crowded.configure(0, DriftConfig(threshold=10.0 + i))
+    crowded.configure(0, DriftConfig(threshold=1.0))
+    crowded.configure(1, DriftConfig(threshold=1.0))
+    (first, second) = crowded.snapshot_columns(np.arange(2))
+    assert first[1]["config"] == second[1]["config"] == DriftConfig(threshold=1.0).as_dict()
+    zero, one = crowded.snapshot(0), crowded.snapshot(1)
+    assert zero["config"] == one["config"]
+    np.testing.assert_array_equal(zero["state"], one["state"])
