@@ -285,26 +285,30 @@ def _structure(packer: msgpack.Packer, template: Mapping[str, Any], count: int,
     key: its keys, its constants as packed, and each array's kind and row shape (appended to
     `leaves`, in the order `_template_segments` packs them)."""
     tokens: list[object] = []
-
-    def walk(value: object) -> None:
-        if isinstance(value, np.ndarray):
-            _check_leaf(value, count)
-            leaves.append(value)
-            tokens.append((value.dtype == np.bool_, value.shape[1:]))
-        elif type(value) is dict:
-            tokens.append(len(value))
-            for key, item in value.items():
-                if not isinstance(key, str):
-                    raise InvalidArgumentError("template", "str keys", _short(key))
-                tokens.append(key)
-                walk(item)
-        elif type(value) in _PLAIN_CONSTANTS:  # (its type too: 1, 1.0 and True are equal)
-            tokens.append((type(value), value))
-        else:  # a float (-0.0 == 0.0, nan != nan), a list, ...: as packed
-            tokens.append(packer.pack(value))
-
-    walk(template)
+    _tokens(packer, template, count, leaves, tokens)
     return tuple(tokens)
+
+
+def _tokens(packer: msgpack.Packer, value: object, count: int, leaves: list[np.ndarray],
+            tokens: list[object]) -> None:
+    # (a module function, not a closure: a recursive closure is a reference cycle, and each
+    # call's arrays then waited for the cyclic collector, 6 MB of them in a 10⁴-plant
+    # checkpoint)
+    if isinstance(value, np.ndarray):
+        _check_leaf(value, count)
+        leaves.append(value)
+        tokens.append((value.dtype == np.bool_, value.shape[1:]))
+    elif type(value) is dict:
+        tokens.append(len(value))
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise InvalidArgumentError("template", "str keys", _short(key))
+            tokens.append(key)
+            _tokens(packer, item, count, leaves, tokens)
+    elif type(value) in _PLAIN_CONSTANTS:  # (its type too: 1, 1.0 and True are equal)
+        tokens.append((type(value), value))
+    else:  # a float (-0.0 == 0.0, nan != nan), a list, ...: as packed
+        tokens.append(packer.pack(value))
 
 
 def _check_leaf(value: np.ndarray, count: int) -> None:
