@@ -1033,6 +1033,27 @@ def test_encoded_checkpoint_is_the_records_byte_for_byte() -> None:
     assert json.loads(rows["b"][4])["rejected"] == 3
 
 
+def test_checkpoint_step_leaves_no_cyclic_garbage() -> None:
+    """A checkpoint step (copy a few plants, encode them) frees everything it made by
+    reference counting alone: the service runs with its long-lived objects frozen and leans
+    on that, and a reference cycle per step (a recursive closure did it once) left each
+    step's arrays to the cyclic collector, megabytes of RSS in a large fleet."""
+    import gc
+
+    fleet, _, _ = _busy_fleet()
+    ids = list(fleet.plants)
+    for _ in range(2):  # (the second pass uses the layouts the first one kept)
+        gc.collect()
+        gc.disable()
+        try:
+            for start in range(0, len(ids), 2):
+                fleet.checkpoint(plant_ids=ids[start : start + 2]).encoded()
+            fleet.checkpoint().encoded()
+            assert gc.collect() == 0
+        finally:
+            gc.enable()
+
+
 def test_checkpoint_in_pieces_after_take_dirty() -> None:
     """take_dirty then checkpoint(plant_ids=…) piece by piece (the service's periodic
     checkpoint): the pieces' records equal one checkpoint's; a plant stepped before its piece
