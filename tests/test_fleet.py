@@ -1054,6 +1054,35 @@ def test_checkpoint_step_leaves_no_cyclic_garbage() -> None:
             gc.enable()
 
 
+def test_ingest_leaves_no_cyclic_garbage() -> None:
+    """Once warm (the first call of a path may fill caches), micro-batches of samples, of
+    SampleBatches, in JSON, with a gap, a duplicate and a malformed message free what they
+    made by reference counting alone, like a checkpoint step (above)."""
+    import gc
+
+    streams = [device_stream(pid, seed=40 + i, n_samples=60) for i, pid in enumerate("pqr")]
+    fleet = fleet_with(streams, psi_spec(every=2))
+
+    def calls(k: int) -> list[list[Msg]]:
+        return [interleave(streams, range(k, k + 4)), [s.batch(k + 4, k + 9) for s in streams],
+                interleave(streams, [k + 9], "json"),
+                [streams[0].sample(k + 11), streams[0].sample(k + 11), ("q", b"\xc1",
+                                                                         MSGPACK_ENCODING)]]
+
+    for batch in calls(0):
+        fleet.ingest(batch, now=0.0)
+    gc.collect()
+    gc.disable()
+    try:
+        for k in (12, 24, 36):
+            for batch in calls(k):
+                result = fleet.ingest(batch, now=0.0)
+                assert result.applied > 0
+            assert gc.collect() == 0, k
+    finally:
+        gc.enable()
+
+
 def test_checkpoint_in_pieces_after_take_dirty() -> None:
     """take_dirty then checkpoint(plant_ids=…) piece by piece (the service's periodic
     checkpoint): the pieces' records equal one checkpoint's; a plant stepped before its piece
