@@ -59,7 +59,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from pathlib import Path
 from types import FrameType
 from typing import Any, Final
@@ -256,6 +256,11 @@ class WyndaService:
         self._encode_cost = _ENCODE_COST_S  # encoding seconds per plant, measured
         self._encode_credit = 0.0  # encoding seconds the worker may still spend (`_encode_some`)
         self._encoded: list[EncodedRow] = []
+        # The piece being encoded, a part at a time (`Checkpoint.encoded_in_parts`): its
+        # parts, its plants, and the seconds its parts took so far.
+        self._piece: Generator[None, None, EncodedRecords] | None = None
+        self._piece_plants = 0
+        self._piece_spent = 0.0
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -826,16 +831,21 @@ class WyndaService:
 
     def _encode_some(self, budget_s: float) -> None:
         """Worker: add `budget_s` to the encoding credit, and while it is positive copy and
-        encode the next plants of the periodic checkpoint, a step of `_ENCODE_STEP` at a
-        time, each step's time taken off the credit; hand the writer a transaction's worth
-        (`_WRITE_SLICE` plants) at a time.
+        encode the next plants of the periodic checkpoint, a piece of `_ENCODE_STEP` plants
+        at a time and a part of a piece at a time (its copy, then each part of
+        `Checkpoint.encoded_in_parts`), each part's time taken off the credit; hand the
+        writer a transaction's worth (`_WRITE_SLICE` plants) at a time.
 
-        Why a credit: a step (≈ 0.5 ms in process) is longer than most loops' budget
-        (≈ 0.06 ms at 42k samples/s), and a step in every loop would run the checkpoint at the
-        pace of the loop, not of its budget: the worker then spent half its time encoding
-        for half a second, the latency tail of every checkpoint. With the credit, a step
-        runs every few loops, as the budget pays for it. It is capped (`_ENCODE_CREDIT_MAX`)
-        so that an idle stretch never pays for a burst of steps.
+        Why a credit: a piece (≈ 0.5 ms in process) is longer than most loops' budget
+        (≈ 0.06 ms at 42k samples/s), and a piece in every loop would run the checkpoint at
+        the pace of the loop, not of its budget: the worker then spent half its time encoding
+        for half a second, the latency tail of every checkpoint. With the credit, a part
+        runs every loop or few, as the budget pays for it. It is capped
+        (`_ENCODE_CREDIT_MAX`) so that an idle stretch never pays for a burst of parts.
+
+        Why parts: a sample that arrives while the worker encodes waits for it, and a piece
+        took ≈ 1.1 ms in the running service (10⁴ plants at 56k samples/s); its parts are
+        about a quarter of that each, and the piece carries over to the next loop.
 
         A few plants at a time, each piece copied under the lock just before it is encoded:
         a checkpoint then never holds more than a few transactions' worth of copies and
@@ -843,38 +853,53 @@ class WyndaService:
         10⁴ plants for the second it took). Each plant is saved as it was at its piece's
         copy; one changed after that is flagged again (`Fleet.take_dirty`).
 
-        Encoding is Python work under the GIL (≈ 16 µs a plant in steps of 32, measured in
+        Encoding is Python work under the GIL (≈ 16 µs a plant in pieces of 32, measured in
         process; rows made from columns, `Checkpoint.encoded`). On the writer thread it
         competed with the worker for the GIL: every time the worker released it (a compiled
         kernel, a Zenoh put) it waited up to a switch interval to get it back, so a
         checkpoint slowed the worker several-fold for a second and put its stall in the
-        latency tail. Done here in short steps there is no contention; the writer is left
+        latency tail. Done here in short parts there is no contention; the writer is left
         with SQLite itself, which runs without the GIL."""
         assert self._store is not None
         if self._saving is None or not self._may_encode():
             return
         due, start = self._saving
-        began, first = time.perf_counter(), start
+        began = time.perf_counter()
         self._encode_credit = credit = min(self._encode_credit + budget_s, _ENCODE_CREDIT_MAX)
         try:
-            while start < len(due) and credit > 0.0:
-                stop = min(start + _ENCODE_STEP, len(due))
-                with self._lock:  # (plants unregistered since `take_dirty` are skipped)
-                    piece = self.fleet.checkpoint(
-                        plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
-                self._encoded += piece.encoded().rows
-                start = stop
-                credit = self._encode_credit - (time.perf_counter() - began)
+            while credit > 0.0 and (self._piece is not None or start < len(due)):
+                part_began = time.perf_counter()
+                finished: EncodedRecords | None = None
+                if self._piece is None:
+                    stop = min(start + _ENCODE_STEP, len(due))
+                    with self._lock:  # (plants unregistered since `take_dirty` are skipped)
+                        piece = self.fleet.checkpoint(
+                            plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
+                    self._piece, self._piece_plants = piece.encoded_in_parts(), stop - start
+                    self._piece_spent = 0.0
+                    start = stop
+                else:
+                    try:
+                        next(self._piece)
+                    except StopIteration as end:
+                        finished = end.value
+                part_end = time.perf_counter()
+                self._piece_spent += part_end - part_began
+                if finished is not None:
+                    self._encoded += finished.rows
+                    self._piece = None
+                    # (a moving mean: the cost per plant changes with the fleet)
+                    spent = self._piece_spent / max(self._piece_plants, 1)
+                    self._encode_cost = 0.8 * self._encode_cost + 0.2 * spent
+                credit = self._encode_credit - (part_end - began)
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
             log.exception("encoding a checkpoint failed: the next checkpoint saves every "
                           "plant")
             self._full_checkpoint = True
             self._saving, self._encoded, self._encode_credit = None, [], 0.0
+            self._piece = None
             return
-        if start > first:  # (a moving mean: the cost per plant changes with the fleet)
-            spent = (time.perf_counter() - began) / (start - first)
-            self._encode_cost = 0.8 * self._encode_cost + 0.2 * spent
-        done = start >= len(due)
+        done = start >= len(due) and self._piece is None
         self._encode_credit = 0.0 if done else credit
         self._saving = None if done else (due, start)
         if (done and self._encoded) or len(self._encoded) >= _WRITE_SLICE:

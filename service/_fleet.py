@@ -46,7 +46,7 @@ import json
 import math
 import operator
 from collections import OrderedDict, deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, ClassVar, Final, NamedTuple, cast
@@ -566,10 +566,26 @@ class Checkpoint:
         packed one by one, and the snapshot dictionaries built first cost as much again),
         and their rows are made from columns (`Store.encode_columns`, without a PlantRecord
         a plant). A plant with alerts kept goes through its PlantRecord, as `records`."""
+        parts = self.encoded_in_parts()
+        while True:
+            try:
+                next(parts)
+            except StopIteration as done:
+                encoded: EncodedRecords = done.value
+                return encoded
+
+    def encoded_in_parts(self) -> Generator[None, None, EncodedRecords]:
+        """`encoded`, a part at a time: each ``next`` does one part (the observers' blobs,
+        the detectors', the rows), and the generator returns what `encoded` returns.
+
+        Why: the service's worker encodes a checkpoint between micro-batches, and a sample
+        that arrives during a part waits for it. In parts of a step of 32 plants (≈ 0.1 ms
+        each in process) the worker can go back to its samples sooner than after the whole
+        step (≈ 0.5 ms; twice that in the running service)."""
         entries = self.entries
         first = entries[0].copy if entries else None
         if all(entry.copy is first and not entry.alerts for entry in entries):
-            return _encode_together(entries)  # (a checkpoint step: one copy, no alerts)
+            return (yield from _encode_together(entries))  # (a step: one copy, no alerts)
         rows: list[EncodedRow | None] = [None] * len(entries)
         by_copy: dict[int, list[int]] = {}
         for i, entry in enumerate(entries):
@@ -578,21 +594,23 @@ class Checkpoint:
             else:
                 by_copy.setdefault(id(entry.copy), []).append(i)
         for members in by_copy.values():
-            made = _encode_together([entries[i] for i in members])
+            made = yield from _encode_together([entries[i] for i in members])
             for i, row in zip(members, made.rows, strict=True):
                 rows[i] = row
         return EncodedRecords([row for row in rows if row is not None])
 
 
-def _encode_together(chosen: list[_Entry]) -> EncodedRecords:
-    """`Checkpoint.encoded` of entries of one copy, none with alerts kept."""
+def _encode_together(chosen: list[_Entry]) -> Generator[None, None, EncodedRecords]:
+    """`Checkpoint.encoded_in_parts` of entries of one copy, none with alerts kept."""
     if not chosen:
         return EncodedRecords([])
     copy = chosen[0].copy
     slots = np.asarray([entry.slot for entry in chosen], dtype=np.int64)
     observers = _packed(copy.bank.snapshot_columns(slots), len(chosen))
+    yield
     drifts = _packed([(where, {"detector": columns, "alerts": []})
                       for where, columns in copy.drift.snapshot_columns(slots)], len(chosen))
+    yield
     last_seqs = [None if seq == NO_SEQ else seq for seq in copy.last_seq[slots].tolist()]
     return Store.encode_columns(
         [entry.plant_id for entry in chosen], [entry.spec_key.decode() for entry in chosen],

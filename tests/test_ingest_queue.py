@@ -164,10 +164,11 @@ def test_checkpoint_encoding_is_paced_to_its_deadline(tmp_path: Path) -> None:
 
 
 def test_checkpoint_steps_run_as_the_credit_pays_for_them(tmp_path: Path) -> None:
-    """A step of the checkpoint runs only while the encoding credit is positive: budgets far
-    below a step's cost add up over loops until one pays for a step (never a step a loop),
-    the credit is capped (an idle stretch pays for no burst), and once every plant is encoded
-    the rows go to the writer and the credit starts from zero."""
+    """A part of the checkpoint (a piece's copy, then each part of its encoding) runs only
+    while the encoding credit is positive: budgets far below a part's cost add up over loops
+    until one pays for a part (never a part a loop), a piece carries over from loop to loop
+    until its parts are done, the credit is capped (an idle stretch pays for no burst), and
+    once every plant is encoded the rows go to the writer and the credit starts from zero."""
     svc = _service(tmp_path)
     svc._store = Store.open(tmp_path)
     try:
@@ -180,14 +181,22 @@ def test_checkpoint_steps_run_as_the_credit_pays_for_them(tmp_path: Path) -> Non
         assert svc._saving == (ids, 0)
         assert svc._encode_credit == 0.0
         small = _app._ENCODE_CREDIT_MAX / 50
-        svc._encode_some(small)  # in credit: one step, which costs more than was paid
+        svc._encode_some(small)  # in credit: one part (the copy), which costs more than paid
         assert svc._saving == (ids, _app._ENCODE_STEP)
+        assert svc._piece is not None
+        assert svc._encoded == []
         assert svc._encode_credit < 0.0
         loops = 0
-        while svc._saving == (ids, _app._ENCODE_STEP) and loops < 10_000:
+        while not svc._encoded and loops < 10_000:  # until the first piece's last part
             svc._encode_some(small)
             loops += 1
-        assert loops > 1  # the step's debt was paid off over several loops first
+        assert loops > 2  # its parts' debts were paid off over several loops
+        assert [row[0] for row in svc._encoded] == ids[: _app._ENCODE_STEP]
+        assert svc._piece is None
+        assert svc._saving == (ids, _app._ENCODE_STEP)
+        while svc._saving == (ids, _app._ENCODE_STEP) and loops < 20_000:
+            svc._encode_some(small)
+            loops += 1
         assert svc._saving == (ids, 2 * _app._ENCODE_STEP)
         for _ in range(100_000):
             if svc._saving is None:
