@@ -80,6 +80,7 @@ from service._fleet import (
     Fleet,
     FleetFullError,
     IngestResult,
+    Plant,
     RegistrationRateError,
     SpecConflictError,
     TokenBucket,
@@ -261,6 +262,10 @@ class WyndaService:
         self._piece: Generator[None, None, EncodedRecords] | None = None
         self._piece_plants = 0
         self._piece_spent = 0.0
+        # Whose rows `_encoded` and the piece hold: each plant id's Plant and epoch when it
+        # was copied (a plant unregistered or reset since then is not written, see
+        # `_hand_over`).
+        self._encoded_owners: dict[str, tuple[Plant, int]] = {}
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -851,7 +856,8 @@ class WyndaService:
         a checkpoint then never holds more than a few transactions' worth of copies and
         encoded rows (a copy of every dirty row up front was ≈ 2 kB a plant, 20 MB of RSS at
         10⁴ plants for the second it took). Each plant is saved as it was at its piece's
-        copy; one changed after that is flagged again (`Fleet.take_dirty`).
+        copy; one changed after that is flagged again (`Fleet.take_dirty`), one unregistered
+        or reset after that is not written (`_hand_over`).
 
         Encoding is Python work under the GIL (≈ 16 µs a plant in pieces of 32, measured in
         process; rows made from columns, `Checkpoint.encoded`). On the writer thread it
@@ -873,8 +879,11 @@ class WyndaService:
                 if self._piece is None:
                     stop = min(start + _ENCODE_STEP, len(due))
                     with self._lock:  # (plants unregistered since `take_dirty` are skipped)
-                        piece = self.fleet.checkpoint(
-                            plant_ids=[pid for pid in due[start:stop] if pid in self.fleet])
+                        chosen = [pid for pid in due[start:stop] if pid in self.fleet]
+                        piece = self.fleet.checkpoint(plant_ids=chosen)
+                        plants = self.fleet.plants
+                        for pid in chosen:
+                            self._encoded_owners[pid] = (plants[pid], plants[pid].epoch)
                     self._piece, self._piece_plants = piece.encoded_in_parts(), stop - start
                     self._piece_spent = 0.0
                     start = stop
@@ -897,14 +906,35 @@ class WyndaService:
                           "plant")
             self._full_checkpoint = True
             self._saving, self._encoded, self._encode_credit = None, [], 0.0
-            self._piece = None
+            self._piece, self._encoded_owners = None, {}
             return
         done = start >= len(due) and self._piece is None
         self._encode_credit = 0.0 if done else credit
         self._saving = None if done else (due, start)
         if (done and self._encoded) or len(self._encoded) >= _WRITE_SLICE:
-            self._writes.put(EncodedRecords(self._encoded))
-            self._encoded = []
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        """Worker: give the writer the encoded rows of the checkpoint, but those of plants
+        unregistered or reset since their piece was copied.
+
+        Why: such a row is stale, and what replaces it (the deletion, the reset plant's save)
+        was queued for the writer when it happened; written after it, the row would bring
+        an unregistered plant back at the next start, or its old epoch back over the reset.
+        Under the lock, so that nothing can be queued between the check and the hand-over."""
+        owners, plants = self._encoded_owners, self.fleet.plants
+
+        def current(plant_id: str) -> bool:
+            plant, epoch = owners[plant_id]
+            return plants.get(plant_id) is plant and plant.epoch == epoch
+
+        with self._lock:
+            rows = [row for row in self._encoded if current(row[0])]
+            if rows:
+                self._writes.put(EncodedRecords(rows))
+        for row in self._encoded:
+            del owners[row[0]]
+        self._encoded = []
 
     def _write(self) -> None:
         """Writer thread: write checkpoints and deletions into SQLite, in order."""

@@ -209,3 +209,38 @@ def test_checkpoint_steps_run_as_the_credit_pays_for_them(tmp_path: Path) -> Non
         assert [row[0] for row in job.rows] == ids
     finally:
         svc._store.close()
+
+
+def test_rows_of_plants_unregistered_or_reset_since_their_copy_are_not_written(
+        tmp_path: Path) -> None:
+    """A checkpoint's rows wait in the worker (a piece in parts, then a transaction's worth);
+    a plant unregistered or reset meanwhile has its deletion or its new epoch queued for the
+    writer already, so its stale row is not handed over after it (it would bring the plant
+    back at the next start, or its old epoch back over the reset). The others are."""
+    svc = _service(tmp_path)
+    svc._store = Store.open(tmp_path)
+    try:
+        spec = PlantSpec(n_states=2, n_params=6, dt=0.01)
+        ids = [f"p{i:03d}" for i in range(_app._ENCODE_STEP + 4)]
+        for plant_id in ids:
+            svc.fleet.register(plant_id, spec)
+        svc._saving = (svc.fleet.take_dirty(every=True), 0)
+        svc._encode_some(_app._ENCODE_CREDIT_MAX / 1000)  # the first piece's copy only
+        assert svc._piece is not None
+        with svc._lock:  # as the control queryable does
+            svc.fleet.unregister("p001")
+            svc._writes.put("p001")
+            svc.fleet.reset("p002")
+        for _ in range(100_000):
+            if svc._saving is None:
+                break
+            svc._encode_some(1.0)
+        assert svc._saving is None
+        jobs = [svc._writes.get_nowait() for _ in range(svc._writes.qsize())]
+        assert jobs[0] == "p001"
+        written = [row[0] for job in jobs[1:] for row in job.rows]
+        assert written == [pid for pid in ids if pid not in ("p001", "p002")]
+        assert svc._encoded_owners == {}
+        assert "p002" in svc.fleet.dirty  # (saved by the next checkpoint, in its new epoch)
+    finally:
+        svc._store.close()
