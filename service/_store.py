@@ -37,7 +37,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, Self, cast
+from typing import Any, Final, NamedTuple, Self, cast
 
 import msgpack
 import numpy as np
@@ -231,7 +231,7 @@ def pack_columns(template: Mapping[str, Any], count: int) -> list[bytes]:
     structure = _structure(packer, template, count, leaves)
     plan = _PLANS.get(structure)
     if plan is None:
-        plan = _Plan.of(packer, template, count)
+        plan = _Plan.of(packer, structure)
         if len(_PLANS) < _MAX_PLANS:
             _PLANS[structure] = plan
     width = plan.blank.shape[0]
@@ -254,21 +254,36 @@ class _Plan:
     starts: tuple[int, ...]
 
     @classmethod
-    def of(cls, packer: msgpack.Packer, template: Mapping[str, Any], count: int) -> _Plan:
-        segments: list[bytes | np.ndarray] = []
-        _template_segments(packer, template, count, segments)
+    def of(cls, packer: msgpack.Packer, structure: tuple[object, ...]) -> _Plan:
+        """The layout of `structure` (`_structure`'s tokens, in packing order)."""
         parts: list[bytes] = []
         starts: list[int] = []
-        at = 0
-        for segment in segments:
-            if isinstance(segment, bytes):
-                parts.append(segment)
-                at += len(segment)
-            else:
-                starts.append(at)
-                parts.append(bytes(segment.shape[1]))
-                at += segment.shape[1]
+        for token in structure:
+            if isinstance(token, _Column):
+                width = 1 if token.boolean else 8 * math.prod(token.shape)
+                if token.shape:  # an array ext: its header is the same for every row
+                    ext = packer.pack(_pack_default(np.zeros(token.shape)))
+                    parts.append(ext[: len(ext) - width])
+                elif not token.boolean:  # msgpack's float 64: 0xcb, then big-endian
+                    parts.append(b"\xcb")
+                starts.append(sum(map(len, parts)))  # (once per structure)
+                parts.append(bytes(width))
+            elif isinstance(token, int):  # a map of that many items
+                parts.append(packer.pack_map_header(token))
+            elif isinstance(token, str):  # a key
+                parts.append(packer.pack(token))
+            elif isinstance(token, bytes):  # a constant, packed
+                parts.append(token)
+            else:  # a constant, as (type, value)
+                parts.append(packer.pack(cast("tuple[type, object]", token)[1]))
         return cls(np.frombuffer(b"".join(parts), dtype=np.uint8), tuple(starts))
+
+
+class _Column(NamedTuple):
+    """A template array in `_structure`'s tokens: its kind and its row shape."""
+
+    boolean: bool
+    shape: tuple[int, ...]
 
 
 # `pack_columns`' plans by template structure (`_structure`); bounded, as a cache whose keys
@@ -282,8 +297,9 @@ _PLAIN_CONSTANTS: Final = frozenset({str, int, bool, type(None)})
 def _structure(packer: msgpack.Packer, template: Mapping[str, Any], count: int,
                leaves: list[np.ndarray]) -> tuple[object, ...]:
     """What the bytes of `template`'s blobs depend on but its arrays' values, as a hashable
-    key: its keys, its constants as packed, and each array's kind and row shape (appended to
-    `leaves`, in the order `_template_segments` packs them)."""
+    key, in packing order (the map headers' sizes, the keys, the constants as (type, value)
+    or packed, each array's kind and row shape as a `_Column`); the arrays are appended to
+    `leaves` in the same order. `_Plan.of` lays the blobs out from it."""
     tokens: list[object] = []
     _tokens(packer, template, count, leaves, tokens)
     return tuple(tokens)
@@ -297,7 +313,7 @@ def _tokens(packer: msgpack.Packer, value: object, count: int, leaves: list[np.n
     if isinstance(value, np.ndarray):
         _check_leaf(value, count)
         leaves.append(value)
-        tokens.append((value.dtype == np.bool_, value.shape[1:]))
+        tokens.append(_Column(bool(value.dtype == np.bool_), value.shape[1:]))
     elif type(value) is dict:
         tokens.append(len(value))
         for key, item in value.items():
@@ -327,31 +343,6 @@ def _leaf_bytes(value: np.ndarray, count: int) -> np.ndarray:
     if value.ndim == 1:
         return value.astype(">f8").view(np.uint8).reshape(count, 8)
     return value.astype("<f8").reshape(count, -1).view(np.uint8)
-
-
-def _template_segments(packer: msgpack.Packer, value: object, count: int,
-                       out: list[bytes | np.ndarray]) -> None:
-    """Append `value`'s packed form to `out`: constant bytes, or (count, k) uint8 columns."""
-    if isinstance(value, np.ndarray):
-        _check_leaf(value, count)
-        if value.dtype != np.bool_:
-            if value.ndim == 1:
-                out.append(b"\xcb")
-            else:  # an array ext: its header is the same for every row
-                header = packer.pack(_pack_default(np.zeros(value.shape[1:])))
-                out.append(header[: len(header) - 8 * math.prod(value.shape[1:])])
-        out.append(_leaf_bytes(value, count))
-    elif type(value) is dict:
-        out.append(packer.pack_map_header(len(value)))
-        for key, item in value.items():
-            if not isinstance(key, str):
-                raise InvalidArgumentError("template", "str keys", _short(key))
-            out.append(packer.pack(key))
-            _template_segments(packer, item, count, out)
-    else:
-        out.append(packer.pack(value))
-    if len(out) > 1 and isinstance(out[-1], bytes) and isinstance(out[-2], bytes):
-        out[-2:] = [out[-2] + out[-1]]
 
 
 def _unpack_ext(code: int, data: bytes) -> np.ndarray:
