@@ -257,15 +257,13 @@ class WyndaService:
         self._encode_cost = _ENCODE_COST_S  # encoding seconds per plant, measured
         self._encode_credit = 0.0  # encoding seconds the worker may still spend (`_encode_some`)
         self._encoded: list[EncodedRow] = []
-        # The piece being encoded, a part at a time (`Checkpoint.encoded_in_parts`): its
-        # parts, its plants, and the seconds its parts took so far.
+        # The piece being encoded, a part at a time (`Checkpoint.encoded_in_parts`), and the
+        # seconds its parts took so far.
         self._piece: Generator[None, None, EncodedRecords] | None = None
-        self._piece_plants = 0
         self._piece_spent = 0.0
-        # Whose rows `_encoded` and the piece hold: each plant id's Plant and epoch when it
-        # was copied (a plant unregistered or reset since then is not written, see
-        # `_hand_over`).
-        self._encoded_owners: dict[str, tuple[Plant, int]] = {}
+        # Whose rows `_encoded` and the piece hold: each plant id's Plant when it was copied
+        # (with the epoch in its row, what `_hand_over` checks is still current).
+        self._encoded_owners: dict[str, Plant] = {}
         self._session: zenoh.Session | None = None
         # What the service publishes (params, errors) goes out through `_outbound`. In router
         # mode that is a client session connected to our own listener: a router session's put
@@ -881,11 +879,9 @@ class WyndaService:
                     with self._lock:  # (plants unregistered since `take_dirty` are skipped)
                         chosen = [pid for pid in due[start:stop] if pid in self.fleet]
                         piece = self.fleet.checkpoint(plant_ids=chosen)
-                        plants = self.fleet.plants
                         for pid in chosen:
-                            self._encoded_owners[pid] = (plants[pid], plants[pid].epoch)
-                    self._piece, self._piece_plants = piece.encoded_in_parts(), stop - start
-                    self._piece_spent = 0.0
+                            self._encoded_owners[pid] = self.fleet.plants[pid]
+                    self._piece, self._piece_spent = piece.encoded_in_parts(), 0.0
                     start = stop
                 else:
                     try:
@@ -898,7 +894,7 @@ class WyndaService:
                     self._encoded += finished.rows
                     self._piece = None
                     # (a moving mean: the cost per plant changes with the fleet)
-                    spent = self._piece_spent / max(self._piece_plants, 1)
+                    spent = self._piece_spent / max(len(finished), 1)
                     self._encode_cost = 0.8 * self._encode_cost + 0.2 * spent
                 credit = self._encode_credit - (part_end - began)
         except Exception:  # a bug must not stop the worker; the next checkpoint is full
@@ -923,13 +919,9 @@ class WyndaService:
         an unregistered plant back at the next start, or its old epoch back over the reset.
         Under the lock, so that nothing can be queued between the check and the hand-over."""
         owners, plants = self._encoded_owners, self.fleet.plants
-
-        def current(plant_id: str) -> bool:
-            plant, epoch = owners[plant_id]
-            return plants.get(plant_id) is plant and plant.epoch == epoch
-
-        with self._lock:
-            rows = [row for row in self._encoded if current(row[0])]
+        with self._lock:  # (row: plant id, spec, epoch, …)
+            rows = [row for row in self._encoded
+                    if plants.get(row[0]) is owners[row[0]] and owners[row[0]].epoch == row[2]]
             if rows:
                 self._writes.put(EncodedRecords(rows))
         for row in self._encoded:
