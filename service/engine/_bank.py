@@ -238,8 +238,8 @@ class ObserverBank:
             if not rows.size or (int(rows.min()) >= 0 and int(rows.max()) < self.capacity
                                  and bool(self._occupied[rows].all())):
                 return rows
-        for i, slot in enumerate(slots):
-            self._check_slot(slot, f"slots[{i}]")
+        for i, slot in enumerate(slots.tolist() if isinstance(slots, np.ndarray) else slots):
+            self._check_slot(slot, f"slots[{i}]")  # (numbers, not numpy scalars, in the error)
         return np.asarray(slots, dtype=np.int64)
 
     def remove(self, slot: int) -> None:
@@ -461,12 +461,7 @@ class ObserverBank:
             raise InvalidArgumentError(
                 "slots", "a 1-D sequence of integer slots", f"{slots!r}"[:120]
             )
-        slot_array = slots.astype(np.int64, copy=True)
-        valid = (slot_array >= 0) & (slot_array < self.capacity)
-        valid[valid] = self._occupied[slot_array[valid]]
-        if not valid.all():
-            r = int(np.flatnonzero(~valid)[0])
-            self._check_slot(int(slot_array[r]), f"slots[{r}]")
+        slot_array = self._occupied_rows(slots.astype(np.int64))  # (astype: a copy)
         if slot_array.size:
             # A repeat within a round shows as equal neighbours once rows are sorted by
             # (round, slot).

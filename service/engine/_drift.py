@@ -625,7 +625,8 @@ class DriftBank:
             if not rows.size or (int(rows.min()) >= 0 and int(rows.max()) < self.capacity):
                 chosen: list[int] = rows.tolist()
                 return chosen
-        return [self._slot(slot) for slot in slots]
+        return [self._slot(slot) for slot in (
+            slots.tolist() if isinstance(slots, np.ndarray) else slots)]
 
     def _reset_row(self, slot: int) -> None:
         self._states[slot] = 0.0
