@@ -83,6 +83,7 @@ from service.engine import (
     WyNDAObserver,
 )
 from service.engine._bank import run_bounds
+from service.engine._capacity import zeros
 from service.engine._kernel import STATUS_OK
 from service.engine._observer import status_error
 from service.engine._parallel import PARALLEL_MIN_ROWS, PARTS
@@ -305,27 +306,27 @@ class _Group:
         cap = self.bank.capacity
         self.drift = DriftBank(n, p, cap)
         self.last_seq = np.full(cap, NO_SEQ, dtype=np.int64)
-        self.applied = np.zeros(cap, dtype=np.int64)
-        self.duplicates = np.zeros(cap, dtype=np.int64)
-        self.gaps = np.zeros(cap, dtype=np.int64)
+        self.applied = zeros(cap, dtype=np.int64)
+        self.duplicates = zeros(cap, dtype=np.int64)
+        self.gaps = zeros(cap, dtype=np.int64)
         self.last_publish = np.full(cap, -math.inf)
         self.every = np.ones(cap, dtype=np.int64)
-        self.min_interval = np.zeros(cap)
-        self.awaiting_x0 = np.zeros(cap, dtype=bool)
+        self.min_interval = zeros(cap)
+        self.awaiting_x0 = zeros(cap, dtype=bool)
         self.psi_group = np.full(cap, -1, dtype=np.int64)  # -1: the device sends Ψ
-        self.t = np.zeros(cap)
-        self.x_hat = np.zeros((cap, n))
-        self.theta = np.zeros((cap, p))
-        self.theta_std = np.zeros((cap, p))
-        self.innovation = np.zeros((cap, n))
-        self.nis = np.zeros(cap)
-        self.dirty = np.zeros(cap, dtype=bool)  # stepped since the last checkpoint
-        self.posterior = np.zeros(cap, dtype=bool)  # x_hat holds x̂(k|k) of a step this run
-        self.holds = np.zeros(cap, dtype=bool)  # the plant's reorder buffer holds samples
+        self.t = zeros(cap)
+        self.x_hat = zeros((cap, n))
+        self.theta = zeros((cap, p))
+        self.theta_std = zeros((cap, p))
+        self.innovation = zeros((cap, n))
+        self.nis = zeros(cap)
+        self.dirty = zeros(cap, dtype=bool)  # stepped since the last checkpoint
+        self.posterior = zeros(cap, dtype=bool)  # x_hat holds x̂(k|k) of a step this run
+        self.holds = zeros(cap, dtype=bool)  # the plant's reorder buffer holds samples
         self.holding = 0  # how many plants of the group hold some (0: the fast path only)
         # The service dropped some of the plant's samples (`Fleet.mark_lost`): its next jump
         # in seq is a gap at once, not held back for samples that will never come.
-        self.lost = np.zeros(cap, dtype=bool)
+        self.lost = zeros(cap, dtype=bool)
 
     _ARRAYS: Final = ("last_seq", "applied", "duplicates", "gaps",
                       "last_publish", "every", "min_interval", "awaiting_x0", "psi_group", "t",
@@ -340,7 +341,7 @@ class _Group:
         self.drift.fit(cap)
         for name in self._ARRAYS:
             old = getattr(self, name)
-            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new = zeros((cap, *old.shape[1:]), dtype=old.dtype)  # (spare rows: no memory)
             new[: old.shape[0]] = old
             setattr(self, name, new)
 

@@ -25,6 +25,7 @@ import numpy as np
 from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine import _kernel
+from service.engine._capacity import zeros
 from service.engine._errors import NumericalError
 from service.engine._layout import (
     CFG_LAMBDA_THETA,
@@ -154,9 +155,9 @@ class ObserverBank:
         self._stream_starts = np.array([start for _, start, _, _ in self._stream_blocks],
                                        dtype=np.int64)
         self._scratch = _kernel.scratch_rows(n, p)
-        self._states = np.zeros((capacity, self._layout.state_size))
-        self._configs = np.zeros((capacity, self._layout.config_size))
-        self._occupied = np.zeros(capacity, dtype=bool)
+        self._states = zeros((capacity, self._layout.state_size))
+        self._configs = zeros((capacity, self._layout.config_size))
+        self._occupied = zeros(capacity, dtype=bool)
         self._free: list[int] = list(range(capacity - 1, -1, -1))
 
     @property
@@ -192,11 +193,11 @@ class ObserverBank:
     def _grow(self) -> None:
         old = self.capacity
         new = 2 * old
-        # Copy into np.zeros arrays rather than concatenate: the new half's pages are mapped
-        # lazily and cost no memory until plants are added there.
+        # Copy into `zeros` arrays rather than concatenate: the new half's pages are mapped
+        # lazily and cost no memory until plants are added there (`_capacity.py`).
         for name in ("_states", "_configs", "_occupied"):
             current = getattr(self, name)
-            grown = np.zeros((new, *current.shape[1:]), dtype=current.dtype)
+            grown = zeros((new, *current.shape[1:]), dtype=current.dtype)
             grown[:old] = current
             setattr(self, name, grown)
         self._free = list(range(new - 1, old - 1, -1)) + self._free

@@ -82,6 +82,7 @@ import numpy as np
 from schemas.checks import as_array, check_count
 from schemas.errors import InvalidArgumentError
 from service.engine._bank import BankStepResult, ObserverBank, StreamStepResult
+from service.engine._capacity import zeros
 from service.engine._errors import SnapshotError
 from service.engine._observer import row_of_columns
 
@@ -569,8 +570,8 @@ class DriftBank:
         # Rows as long as the bank's detectors need: the GLR accumulators ((K+1)p + K floats,
         # a quarter of a (2, 6) row) only once a plant is configured for GLR (`_widen`).
         self._size = _state_size_without_glr(self._n, self._p)
-        self._states = np.zeros((capacity, self._size))
-        self._cfgs = np.zeros((capacity, CONFIG_SIZE))
+        self._states = zeros((capacity, self._size))
+        self._cfgs = zeros((capacity, CONFIG_SIZE))
         self._configs: list[DriftConfig | None] = [None] * capacity
         # One object per distinct config (the first _SHARED_CONFIGS of them): plants configured
         # alike then hold the same DriftConfig, and a snapshot groups them by identity. Why:
@@ -589,7 +590,7 @@ class DriftBank:
         """Rows long enough for GLR (once; the added floats are zero, as in a fresh row)."""
         full = state_size(self._n, self._p)
         if self._size < full:
-            states = np.zeros((self.capacity, full))
+            states = zeros((self.capacity, full))
             states[:, : self._size] = self._states
             self._states, self._size = states, full
 
@@ -603,10 +604,10 @@ class DriftBank:
         old = self.capacity
         if capacity <= old:
             return
-        # np.zeros maps fresh pages lazily: rows not yet used cost no memory until written.
-        states = np.zeros((capacity, self._size))
+        # Rows not yet used cost no memory until written (`_capacity.py`).
+        states = zeros((capacity, self._size))
         states[:old] = self._states
-        cfgs = np.zeros((capacity, CONFIG_SIZE))
+        cfgs = zeros((capacity, CONFIG_SIZE))
         cfgs[:old] = self._cfgs
         self._states, self._cfgs = states, cfgs
         self._configs.extend([None] * (capacity - old))

@@ -1,0 +1,99 @@
+"""Spare capacity costs no memory (`service/engine/_capacity.py`): a bank's, a detector bank's
+and the Fleet's per-slot arrays have resident pages for the rows in use, not for the rows a
+doubling added. That must hold whatever glibc's allocator has seen before, which is what
+``np.zeros`` does not promise."""
+
+from __future__ import annotations
+
+import os
+import struct
+import sys
+
+import numpy as np
+import pytest
+
+from schemas.messages import PlantSpec
+from service._fleet import Fleet, observer_from_spec
+from service.engine import DriftBank, ObserverBank
+from service.engine._capacity import zeros
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="reads /proc/self/pagemap")
+
+PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def _resident_bytes(array: np.ndarray) -> int:
+    """Bytes of `array`'s pages that are mapped now (the "present" bit of pagemap, readable
+    without privileges)."""
+    first = array.ctypes.data // PAGE
+    last = (array.ctypes.data + array.nbytes - 1) // PAGE
+    with open("/proc/self/pagemap", "rb") as pagemap:
+        pagemap.seek(first * 8)
+        entries = pagemap.read((last - first + 1) * 8)
+    return PAGE * sum(entry >> 63 for (entry,) in struct.iter_unpack("Q", entries))
+
+
+def _dirty_the_allocator() -> None:
+    """What a running service does to glibc's malloc before a bank grows: it frees a large
+    mmapped block (which raises the dynamic mmap threshold to that block's size) and megabyte
+    blocks on the heap (which calloc then reuses and must clear page by page)."""
+    big = np.ones(24 << 20, dtype=np.uint8)
+    del big
+    blocks = [np.ones(m << 20, dtype=np.uint8) for m in (1, 2, 3, 4, 6, 8)]
+    keep = np.ones(1, dtype=np.uint8)  # (a block above them: the heap's top stays put)
+    del blocks
+    assert keep[0] == 1
+
+
+def test_zeros_is_np_zeros() -> None:
+    for shape, dtype in (((3, 4), np.float64), (5, np.int64), ((70_000,), bool),
+                         ((9_000, 13), np.float64), ((1 << 17,), np.int64)):
+        array = zeros(shape, dtype=dtype)
+        expected = np.zeros(shape, dtype=dtype)
+        assert array.shape == expected.shape and array.dtype == expected.dtype
+        assert array.flags.c_contiguous and array.flags.writeable
+        assert not array.any()
+        array.reshape(-1)[-1] = 1  # writable to the end
+        assert array.sum() == 1
+
+
+def test_spare_rows_of_a_large_array_are_not_resident() -> None:
+    _dirty_the_allocator()
+    array = zeros((1 << 14, 98))  # 12.25 MiB: a detector bank of 16,384 (2, 6) rows
+    array[:100] = 1.0
+    assert _resident_bytes(array) <= 100 * 98 * 8 + 2 * PAGE
+    array[-1] = 2.0  # and a row written later is there
+    assert _resident_bytes(array) <= 100 * 98 * 8 + 4 * PAGE
+    assert array[-1, 0] == 2.0 and array[100:-1].sum() == 0.0
+
+
+def test_banks_that_grew_are_resident_for_their_plants_only() -> None:
+    _dirty_the_allocator()
+    observers = ObserverBank(2, 6, capacity=4096)
+    detectors = DriftBank(2, 6, 4096)
+    plants = 4097  # one past the capacity: doubled to 8,192 rows
+    observer = observer_from_spec(PlantSpec(n_states=2, n_params=6, dt=0.01))
+    for _ in range(plants):
+        observers.add(observer)
+    detectors.fit(observers.capacity)
+    assert observers.capacity == 8192 and detectors.capacity == 8192
+    states = observers._states
+    assert _resident_bytes(states) <= plants * states.shape[1] * 8 + 2 * PAGE
+    # (its first 4,096 rows were copied when it grew: the rows a doubling added are spare)
+    assert _resident_bytes(detectors._states[4096:]) <= 2 * PAGE
+
+
+def test_fleet_per_slot_arrays_hold_pages_for_used_slots_only() -> None:
+    _dirty_the_allocator()
+    fleet = Fleet(max_plants=20_000)
+    spec = PlantSpec(n_states=2, n_params=6, dt=0.01)
+    plants = 8_193  # the per-slot arrays doubled to 16,384 rows on the last one
+    for i in range(plants):
+        fleet.register(f"cap-{i:05d}", spec)
+    group = fleet.plants["cap-00000"].group
+    assert group.bank.capacity == 16_384
+    for name in ("theta", "theta_std", "x_hat", "applied"):
+        array = getattr(group, name)
+        used = plants * array.nbytes // array.shape[0]
+        assert _resident_bytes(array) <= used + 2 * PAGE, name
