@@ -51,8 +51,10 @@ def test_zeros_is_np_zeros() -> None:
                          ((9_000, 13), np.float64), ((1 << 17,), np.int64)):
         array = zeros(shape, dtype=dtype)
         expected = np.zeros(shape, dtype=dtype)
-        assert array.shape == expected.shape and array.dtype == expected.dtype
-        assert array.flags.c_contiguous and array.flags.writeable
+        assert array.shape == expected.shape
+        assert array.dtype == expected.dtype
+        assert array.flags.c_contiguous
+        assert array.flags.writeable
         assert not array.any()
         array.reshape(-1)[-1] = 1  # writable to the end
         assert array.sum() == 1
@@ -65,7 +67,8 @@ def test_spare_rows_of_a_large_array_are_not_resident() -> None:
     assert _resident_bytes(array) <= 100 * 98 * 8 + 2 * PAGE
     array[-1] = 2.0  # and a row written later is there
     assert _resident_bytes(array) <= 100 * 98 * 8 + 4 * PAGE
-    assert array[-1, 0] == 2.0 and array[100:-1].sum() == 0.0
+    assert array[-1, 0] == 2.0
+    assert array[100:-1].sum() == 0.0
 
 
 def test_banks_that_grew_are_resident_for_their_plants_only() -> None:
@@ -77,7 +80,8 @@ def test_banks_that_grew_are_resident_for_their_plants_only() -> None:
     for _ in range(plants):
         observers.add(observer)
     detectors.fit(observers.capacity)
-    assert observers.capacity == 8192 and detectors.capacity == 8192
+    assert observers.capacity == 8192
+    assert detectors.capacity == 8192
     states = observers._states
     assert _resident_bytes(states) <= plants * states.shape[1] * 8 + 2 * PAGE
     # (its first 4,096 rows were copied when it grew: the rows a doubling added are spare)
@@ -97,3 +101,29 @@ def test_fleet_per_slot_arrays_hold_pages_for_used_slots_only() -> None:
         array = getattr(group, name)
         used = plants * array.nbytes // array.shape[0]
         assert _resident_bytes(array) <= used + 2 * PAGE, name
+
+
+def test_slots_are_handed_out_lowest_first_and_freed_ones_reused_first() -> None:
+    """The bank keeps no list of its spare slots (a Python int each): a freed slot is reused
+    first, the last freed first, then the lowest never used; growth and copies keep that."""
+    bank = ObserverBank(2, 6, capacity=4)
+    observer = observer_from_spec(PlantSpec(n_states=2, n_params=6, dt=0.01))
+    assert [bank.add(observer) for _ in range(3)] == [0, 1, 2]
+    bank.remove(1)
+    bank.remove(0)
+    assert bank.add(observer) == 0
+    assert bank.add(observer) == 1
+    assert [bank.add(observer) for _ in range(3)] == [3, 4, 5]  # (grew from 4 to 8 at 4)
+    assert bank.capacity == 8
+    assert len(bank) == 6
+    bank.remove(4)
+    twin = bank.copy(rows=5)  # slots 0-4: 4 free, none unused
+    assert twin.capacity == 5
+    assert twin.add(observer) == 4
+    assert twin.add(observer) == 5
+    assert twin.capacity == 10
+    whole = bank.copy()
+    assert [whole.add(observer) for _ in range(3)] == [4, 6, 7]
+    taken = bank.take([0, 2])
+    assert len(taken) == 2
+    assert taken.add(observer) == 2

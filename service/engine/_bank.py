@@ -158,7 +158,11 @@ class ObserverBank:
         self._states = zeros((capacity, self._layout.state_size))
         self._configs = zeros((capacity, self._layout.config_size))
         self._occupied = zeros(capacity, dtype=bool)
-        self._free: list[int] = list(range(capacity - 1, -1, -1))
+        # Slots freed by `remove`, reused first (the last freed first); then the slots from
+        # `_unused` up, which no plant has used yet. (A list of every spare slot would cost a
+        # Python int each: ≈ 36 B per spare row of a bank that doubled.)
+        self._free: list[int] = []
+        self._unused = 0
 
     @property
     def n_states(self) -> int:
@@ -200,7 +204,6 @@ class ObserverBank:
             grown = zeros((new, *current.shape[1:]), dtype=current.dtype)
             grown[:old] = current
             setattr(self, name, grown)
-        self._free = list(range(new - 1, old - 1, -1)) + self._free
 
     def _check_observer(self, observer: object) -> WyNDAObserver:
         if not isinstance(observer, WyNDAObserver):
@@ -216,9 +219,13 @@ class ObserverBank:
     def add(self, observer: WyNDAObserver) -> int:
         """Copy `observer` into the bank; returns its slot (stable until removed)."""
         observer = self._check_observer(observer)
-        if not self._free:
-            self._grow()
-        slot = self._free.pop()
+        if self._free:
+            slot = self._free.pop()
+        else:
+            if self._unused == self.capacity:
+                self._grow()
+            slot = self._unused
+            self._unused += 1
         self._states[slot] = observer._state
         self._configs[slot] = observer._cfg
         self._occupied[slot] = True
@@ -317,8 +324,8 @@ class ObserverBank:
         needs no more than the highest occupied slot, and a bank's capacity doubles."""
         rows = self.capacity if rows is None else min(check_count(rows, "rows"), self.capacity)
         return self._twin(self._states[:rows].copy(), self._configs[:rows].copy(),
-                          self._occupied[:rows].copy(), [slot for slot in self._free
-                                                         if slot < rows])
+                          self._occupied[:rows].copy(),
+                          [slot for slot in self._free if slot < rows], min(self._unused, rows))
 
     def take(self, slots: Sequence[int] | np.ndarray) -> ObserverBank:
         """An independent bank of the plants in `slots` only: its slot i holds a copy of the
@@ -330,17 +337,18 @@ class ObserverBank:
         """
         rows = self._occupied_rows(slots)
         return self._twin(self._states[rows], self._configs[rows],
-                          np.ones(rows.shape[0], dtype=bool), [])
+                          np.ones(rows.shape[0], dtype=bool), [], int(rows.shape[0]))
 
     def _twin(self, states: np.ndarray, configs: np.ndarray, occupied: np.ndarray,
-              free: list[int]) -> ObserverBank:
+              free: list[int], unused: int) -> ObserverBank:
         twin = ObserverBank.__new__(ObserverBank)
         twin._layout, twin._offsets = self._layout, self._offsets
         twin._output_blocks, twin._stream_blocks = self._output_blocks, self._stream_blocks
         twin._all_columns, twin._stream_columns = self._all_columns, self._stream_columns
         twin._stream_starts = self._stream_starts
         twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
-        twin._states, twin._configs, twin._occupied, twin._free = states, configs, occupied, free
+        twin._states, twin._configs, twin._occupied = states, configs, occupied
+        twin._free, twin._unused = free, unused
         return twin
 
     def step_rounds(self, slots: Sequence[int] | np.ndarray, Y: np.ndarray, Psi: np.ndarray,
