@@ -348,6 +348,8 @@ def _update_rows(  # pragma: no cover - compiled
     G = np.empty((n, p))
     A = np.empty((n, n))
     z = np.empty(p)
+    inv_var = np.empty(n)
+    white = np.empty(n)
     for r in range(slots.shape[0]):
         events[r] = EV_NONE
         stat_out[r] = 0.0
@@ -388,11 +390,15 @@ def _update_rows(  # pragma: no cover - compiled
         # The gate's statistic: the innovations' windowed mean square, each equation in units
         # of its tracked variance (≈ 1 under no change; a real change makes the prediction
         # error grow — ~5–10 σ within 50 ms on the drifting MSD).
+        # D = diag(1/σᵢ²) (0 for an equation with no variance yet) and D e, once a row: the
+        # score and information of every parameter reuse them (a division per parameter and
+        # equation was a sixth of the detector's time).
         wn = 0.0
         for i in range(n):
             w = X[o_ve + i]
-            if w > 0.0:
-                wn += innov[r, i] * innov[r, i] / w
+            inv_var[i] = 1.0 / w if w > 0.0 else 0.0
+            white[i] = innov[r, i] * inv_var[i]
+            wn += innov[r, i] * white[i]
         X[_S_WNIS] = beta * X[_S_WNIS] + (1.0 - beta) * wn / n
         # score, information, windowed sums
         zmax = 0.0
@@ -400,10 +406,8 @@ def _update_rows(  # pragma: no cover - compiled
             sj = 0.0
             ij = 0.0
             for i in range(n):
-                w = X[o_ve + i]
-                if w > 0.0:
-                    sj -= G[i, j] * innov[r, i] / w
-                    ij += G[i, j] * G[i, j] / w
+                sj -= G[i, j] * white[i]
+                ij += G[i, j] * G[i, j] * inv_var[i]
             X[o_M + j] = beta * X[o_M + j] + sj
             X[o_Q + j] = beta * beta * X[o_Q + j] + ij
             if count < c[_C_TS]:
@@ -411,14 +415,16 @@ def _update_rows(  # pragma: no cover - compiled
             else:
                 X[o_QL + j] = bs * X[o_QL + j] + (1.0 - bs) * ij
             q = X[o_Q + j]
-            zeta = X[o_M + j] / math.sqrt(q) if q > 0.0 else 0.0
+            # ζ² = M²/Q calibrates C; z = ζ/√C = M/√(Q C): one square root, not two.
+            mj = X[o_M + j]
+            zeta2 = mj * mj / q if q > 0.0 else 0.0
             cj = X[o_C + j]
             if count < warm:
-                X[o_C + j] = (cj * count + zeta * zeta) / (count + 1.0)
+                X[o_C + j] = (cj * count + zeta2) / (count + 1.0)
             elif X[_S_COOL] == 0.0 and not active:
-                X[o_C + j] = bs * cj + (1.0 - bs) * min(zeta * zeta, clip2 * cj)
+                X[o_C + j] = bs * cj + (1.0 - bs) * min(zeta2, clip2 * cj)
             cj = X[o_C + j]
-            z[j] = zeta / math.sqrt(cj) if cj > 0.0 else 0.0
+            z[j] = mj / math.sqrt(q * cj) if q > 0.0 and cj > 0.0 else 0.0
             zmax = max(zmax, abs(z[j]))
             # θ̂ reference mean and fluctuation, learned while no alarm episode is open
             if not active:
