@@ -18,7 +18,6 @@ import platform
 import statistics
 import sys
 import time
-import tracemalloc
 from collections.abc import Callable
 from pathlib import Path
 
@@ -29,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.append(str(Path(__file__).resolve().parent))
 
 import pywynda
+from _memory import resident_bytes
 from _results import Results, add_output_args, command_line
 
 from service.engine import ObserverBank, WyNDAObserver
@@ -97,17 +97,17 @@ def bank_case(plants: int, repeats: int) -> dict[str, float]:
         a.append(timed(run_bank, 1)[0])
         b.append(timed(run_loop, 1)[0])
 
-    tracemalloc.start()
-    before = tracemalloc.take_snapshot()
-    probe = ObserverBank(n, p, capacity=1000)
-    for _ in range(1000):
+    # What the OS holds for a bank that has doubled: 2,049 plants in 4,096 rows. The rows not
+    # yet used must cost nothing (`service/engine/_capacity.py`; their pages are not mapped).
+    probe = ObserverBank(n, p, capacity=1024)
+    for _ in range(2049):
         probe.add(template)
-    after = tracemalloc.take_snapshot()
-    tracemalloc.stop()
-    traced = sum(s.size_diff for s in after.compare_to(before, "filename")) / 1000
+    arrays = (probe._states, probe._configs, probe._occupied)
+    resident = sum(resident_bytes(array) for array in arrays) / 2049
     return {"wynda": statistics.median(a), "wynda_min": min(a), "wynda_max": max(a),
             "pywynda": statistics.median(b), "pywynda_min": min(b), "pywynda_max": max(b),
-            "bytes_per_plant": float(bank.bytes_per_plant), "traced_bytes_per_plant": traced}
+            "bytes_per_plant": float(bank.bytes_per_plant), "resident_bytes_per_plant": resident}
+
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,14 +157,14 @@ def main(argv: list[str] | None = None) -> int:
              value=r["wynda"], limit=0.02 * r["pywynda"])
     bank.row("bank memory per plant, stored", f"{r['bytes_per_plant']:.0f} B", target="≤ 3000 B",
              ok=r["bytes_per_plant"] <= 3000, value=r["bytes_per_plant"], limit=3000.0)
-    bank.row("bank memory per plant, traced by tracemalloc",
-             f"{r['traced_bytes_per_plant']:.0f} B", target="≤ 3000 B",
-             ok=r["traced_bytes_per_plant"] <= 3000, value=r["traced_bytes_per_plant"],
+    bank.row("bank memory per plant, resident (2,049 plants in 4,096 rows)",
+             f"{r['resident_bytes_per_plant']:.0f} B", target="≤ 3000 B",
+             ok=r["resident_bytes_per_plant"] <= 3000, value=r["resident_bytes_per_plant"],
              limit=3000.0)
     print(f"{f'{plants} plants (2, 6)':<24}{ours:>22}{theirs:>22}{ratio:>9.4f}{'≤ 0.02':>9}"
           f"{'  ok' if ratio <= 0.02 else '  MISSED'}  (1/{1 / ratio:.0f})")
     print(f"bank memory per plant: {r['bytes_per_plant']:.0f} B stored, "
-          f"{r['traced_bytes_per_plant']:.0f} B traced by tracemalloc (goal ≤ 3000 B)")
+          f"{r['resident_bytes_per_plant']:.0f} B resident (goal ≤ 3000 B)")
     results.elapsed_s = time.perf_counter() - started
     if args.json:
         results.save(args.json)

@@ -6,8 +6,8 @@ doubling added. That must hold whatever glibc's allocator has seen before, which
 from __future__ import annotations
 
 import os
-import struct
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,21 +17,13 @@ from service._fleet import Fleet, observer_from_spec
 from service.engine import DriftBank, ObserverBank
 from service.engine._capacity import zeros
 
+sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))  # after the product's
+from _memory import resident_bytes
+
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="reads /proc/self/pagemap")
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
-
-
-def _resident_bytes(array: np.ndarray) -> int:
-    """Bytes of `array`'s pages that are mapped now (the "present" bit of pagemap, readable
-    without privileges)."""
-    first = array.ctypes.data // PAGE
-    last = (array.ctypes.data + array.nbytes - 1) // PAGE
-    with open("/proc/self/pagemap", "rb") as pagemap:
-        pagemap.seek(first * 8)
-        entries = pagemap.read((last - first + 1) * 8)
-    return PAGE * sum(entry >> 63 for (entry,) in struct.iter_unpack("Q", entries))
 
 
 def _dirty_the_allocator() -> None:
@@ -64,9 +56,9 @@ def test_spare_rows_of_a_large_array_are_not_resident() -> None:
     _dirty_the_allocator()
     array = zeros((1 << 14, 98))  # 12.25 MiB: a detector bank of 16,384 (2, 6) rows
     array[:100] = 1.0
-    assert _resident_bytes(array) <= 100 * 98 * 8 + 2 * PAGE
+    assert resident_bytes(array) <= 100 * 98 * 8 + 2 * PAGE
     array[-1] = 2.0  # and a row written later is there
-    assert _resident_bytes(array) <= 100 * 98 * 8 + 4 * PAGE
+    assert resident_bytes(array) <= 100 * 98 * 8 + 4 * PAGE
     assert array[-1, 0] == 2.0
     assert array[100:-1].sum() == 0.0
 
@@ -83,9 +75,9 @@ def test_banks_that_grew_are_resident_for_their_plants_only() -> None:
     assert observers.capacity == 8192
     assert detectors.capacity == 8192
     states = observers._states
-    assert _resident_bytes(states) <= plants * states.shape[1] * 8 + 2 * PAGE
+    assert resident_bytes(states) <= plants * states.shape[1] * 8 + 2 * PAGE
     # (its first 4,096 rows were copied when it grew: the rows a doubling added are spare)
-    assert _resident_bytes(detectors._states[4096:]) <= 2 * PAGE
+    assert resident_bytes(detectors._states[4096:]) <= 2 * PAGE
 
 
 def test_fleet_per_slot_arrays_hold_pages_for_used_slots_only() -> None:
@@ -100,7 +92,7 @@ def test_fleet_per_slot_arrays_hold_pages_for_used_slots_only() -> None:
     for name in ("theta", "theta_std", "x_hat", "applied"):
         array = getattr(group, name)
         used = plants * array.nbytes // array.shape[0]
-        assert _resident_bytes(array) <= used + 2 * PAGE, name
+        assert resident_bytes(array) <= used + 2 * PAGE, name
 
 
 def test_slots_are_handed_out_lowest_first_and_freed_ones_reused_first() -> None:
