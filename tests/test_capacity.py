@@ -119,3 +119,24 @@ def test_slots_are_handed_out_lowest_first_and_freed_ones_reused_first() -> None
     taken = bank.take([0, 2])
     assert len(taken) == 2
     assert taken.add(observer) == 2
+
+
+def test_large_arrays_are_private_memory() -> None:
+    """Anonymous and private, like the heap: not shared memory (Python's default for an
+    anonymous mmap), which a forked child would write through instead of copying."""
+    def shared_kb() -> int:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("RssShmem:"):
+                return int(line.split()[1])
+        raise AssertionError("no RssShmem in /proc/self/status")
+
+    array = zeros((1 << 20,))  # 8 MiB
+    before = shared_kb()
+    array[:] = 1.0
+    assert shared_kb() - before < 1024  # not these 8 MiB
+    child = os.fork()
+    if child == 0:  # pragma: no cover - the child
+        array[0] = 5.0
+        os._exit(0)
+    os.waitpid(child, 0)
+    assert array[0] == 1.0  # the child's write was its own copy

@@ -28,6 +28,9 @@ __all__ = ["zeros"]
 
 # Below this, calloc is as good: a block this small is at most a page or two of spare rows.
 _MMAP_MIN_BYTES = 1 << 16
+# (Windows has no flags: its anonymous mappings are private to the process.)
+_PRIVATE: dict[str, int] = (
+    {"flags": mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS} if hasattr(mmap, "MAP_PRIVATE") else {})
 
 
 def zeros(shape: int | tuple[int, ...], dtype: type | np.dtype = np.float64) -> np.ndarray:
@@ -39,6 +42,8 @@ def zeros(shape: int | tuple[int, ...], dtype: type | np.dtype = np.float64) -> 
     size = count * kind.itemsize
     if size < _MMAP_MIN_BYTES:
         return np.zeros(dims, dtype=kind)
+    # Private: Python's default for an anonymous mapping is MAP_SHARED, which is shared memory
+    # (counted as such, and written through by a forked child instead of copied on write).
     # The array keeps the mapping alive (its base); freeing the array unmaps it.
-    buffer = mmap.mmap(-1, size)
+    buffer = mmap.mmap(-1, size, **_PRIVATE)
     return np.frombuffer(buffer, dtype=kind, count=count).reshape(dims)
