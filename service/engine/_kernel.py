@@ -151,7 +151,7 @@ def _step_block(
     tkte = tr + n  # p: Kθ e
     tacc = tkte + p  # scalars per lane from here on
     t_trace_prior, t_trace_removed, t_trace_post = tacc, tacc + 1, tacc + 2
-    t_inflate, t_credit = tacc + 3, tacc + 4
+    t_inflate, t_credit, t_nonfinite = tacc + 3, tacc + 4, tacc + 5
 
     for i in range(n):
         for b in range(lanes):
@@ -386,11 +386,17 @@ def _step_block(
         for b in range(lanes):
             O[onis, b] += O[oe + i, b] * T[tv + i, b]
 
-    # Commit only a fully finite result.
+    # Commit only a fully finite result. x − x is 0 for a finite x and NaN otherwise, so a
+    # lane's sum of them is NaN if any of its outputs is not finite: a branch-free loop over
+    # the lanes, which vectorises (a test and a branch per output and lane did not).
+    for b in range(lanes):
+        T[t_nonfinite, b] = 0.0
     for r in range(O.shape[0]):
         for b in range(lanes):
-            if st[b] == 0 and not np.isfinite(O[r, b]):
-                st[b] = STATUS_NOT_FINITE_RESULT
+            T[t_nonfinite, b] += O[r, b] - O[r, b]
+    for b in range(lanes):
+        if st[b] == 0 and T[t_nonfinite, b] != 0.0:
+            st[b] = STATUS_NOT_FINITE_RESULT
     for b in range(lanes):
         if st[b] == 0:
             for i in range(n):
@@ -966,7 +972,7 @@ def _step_plant(
 
 def scratch_rows(n: int, p: int) -> int:
     """Rows of scratch `_step_block` needs for (n, p)."""
-    return 3 * n * n + 3 * n * p + 2 * n + p + 5
+    return 3 * n * n + 3 * n * p + 2 * n + p + 6
 
 
 @_jit
