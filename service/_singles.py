@@ -35,9 +35,12 @@ in one compiled pass over the layouts `codec.canonical_plans` describes.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import math
 from collections.abc import Sequence
-from typing import Final
+from pathlib import Path
+from typing import Any, Final
 
 import numba as nb
 import numpy as np
@@ -50,7 +53,7 @@ from schemas.codec import (
     encode,
 )
 from schemas.messages import PlantSpec, Sample
-from service.engine import DriftBank, ObserverBank, _drift, _kernel
+from service.engine import DriftBank, ObserverBank, _drift, _kernel, _layout
 from service.engine._layout import CFG_SAFEGUARDS
 
 __all__ = ["NO_SEQ", "REFUSED", "decode_samples", "step_singles", "warm_up"]
@@ -172,6 +175,38 @@ def step_singles(  # pragma: no cover - compiled
         if events[i] != 0:
             any_event = 1
     return count, any_event, refused
+
+
+def flush_if_changed(dispatchers: Sequence[Any], sources: Sequence[str | Path],
+                     stamp_name: str) -> bool:
+    """Empty the on-disk caches of `dispatchers` (numba functions compiled with ``cache=True``)
+    when the files `sources` have changed since their code was cached; returns whether it did.
+
+    Why: numba keys a function's cache on its own source file only, yet a compiled function
+    carries a copy of every compiled function it calls and every global it reads. After an
+    update that changed `_kernel.py` or `_drift.py` but not this file, `step_singles` would run
+    the old observer and detector from its cache while the general path runs the new ones —
+    two answers for one plant (seen here, after a change to the detector's arithmetic), or a
+    kernel reading a changed layout wrongly. The sources' digest is kept next to the cache
+    (`stamp_name`); a cache that cannot be written is left alone (numba could not write it
+    either)."""
+    digest = hashlib.sha256()
+    for source in sources:
+        digest.update(Path(source).read_bytes())
+    folder = dispatchers[0]._cache.cache_path
+    if folder is None:  # (not cached on disk)
+        return False
+    stamp = Path(folder) / stamp_name
+    try:
+        if stamp.read_text(encoding="ascii") == digest.hexdigest():
+            return False
+    except (OSError, UnicodeDecodeError):
+        pass  # no stamp yet (a fresh cache, or an older wynda): flushing is always safe
+    for dispatcher in dispatchers:
+        dispatcher._cache.flush()
+    with contextlib.suppress(OSError):
+        stamp.write_text(digest.hexdigest(), encoding="ascii")
+    return True
 
 
 def warm_up(bank: ObserverBank, drift: DriftBank, slot: int) -> None:
@@ -311,3 +346,9 @@ def decode_samples(payloads: Sequence[bytes], layout: SampleLayout) -> Canonical
     return CanonicalSamples(ok, seq, t, y, u if has_u.any() else None,
                             psi.reshape(count, n, p) if has_psi.any() else None, has_u,
                             has_psi)
+
+
+# (the modules whose compiled functions and constants `step_singles` compiles in: see
+# `flush_if_changed`)
+flush_if_changed((step_singles, _decode_rows),
+                 (_kernel.__file__, _drift.__file__, _layout.__file__), "_singles.depends")
