@@ -109,7 +109,6 @@ def bank_case(plants: int, repeats: int) -> dict[str, float]:
             "bytes_per_plant": float(bank.bytes_per_plant), "resident_bytes_per_plant": resident}
 
 
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_output_args(parser)

@@ -389,10 +389,10 @@ def _update_rows(  # pragma: no cover - compiled
         X[_S_VE_N] = nve + 1.0
         # The gate's statistic: the innovations' windowed mean square, each equation in units
         # of its tracked variance (≈ 1 under no change; a real change makes the prediction
-        # error grow — ~5–10 σ within 50 ms on the drifting MSD).
-        # D = diag(1/σᵢ²) (0 for an equation with no variance yet) and D e, once a row: the
-        # score and information of every parameter reuse them (a division per parameter and
-        # equation was a sixth of the detector's time).
+        # error grow — ~5–10 σ within 50 ms on the drifting MSD). D = diag(1/σᵢ²) (0 for an
+        # equation with no variance yet) and D e are computed once a row: the score and the
+        # information of every parameter reuse them (a division per parameter and equation
+        # was a sixth of the detector's time).
         wn = 0.0
         for i in range(n):
             w = X[o_ve + i]
