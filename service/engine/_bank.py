@@ -346,7 +346,7 @@ class ObserverBank:
         twin._output_blocks, twin._stream_blocks = self._output_blocks, self._stream_blocks
         twin._all_columns, twin._stream_columns = self._all_columns, self._stream_columns
         twin._stream_starts = self._stream_starts
-        twin._scratch = _kernel.scratch_rows(self.n_states, self.n_params)
+        twin._scratch = self._scratch
         twin._states, twin._configs, twin._occupied = states, configs, occupied
         twin._free, twin._unused = free, unused
         return twin
