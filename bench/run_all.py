@@ -45,8 +45,11 @@ SCRIPTS: dict[str, tuple[str, dict[str, list[str]], dict[str, float]]] = {
               {}, {"tiny": 60, "quick": 120, "full": 600}),
     "compare": ("wynda, pywynda, PySINDy and EW-RLS on identical data",
                 {}, {"tiny": 60, "quick": 240, "full": 1800}),
+    # (full: its first 25 of 27 runs took 1,650 s here when the bound was 1,800 s, which
+    # cut it off; most of it is the false-alarm runs of dc_motor and maglev, dt 0.1 ms: 600,000
+    # samples a seed, ≈ 250 s each per detector)
     "drift": ("drift alerts and false alarms",
-              {}, {"tiny": 60, "quick": 240, "full": 1800}),
+              {}, {"tiny": 60, "quick": 240, "full": 3600}),
     "scaling": ("cost and throughput against fleet size, batch size and load",
                 {}, {"tiny": 90, "quick": 300, "full": 1800}),
     "service": ("the running service against raw Zenoh",
