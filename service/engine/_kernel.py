@@ -256,19 +256,31 @@ def _step_block(
                 T[a2, b] += T[tGp + i * p + k, b] * T[tkte + k, b]
         for b in range(lanes):
             O[oxh + i, b] = X[sx + i, b] + (T[a1, b] + T[a2, b])
-    for i in range(n):
-        for b in range(lanes):
-            T[tr + i, b] = Yb[i, b] - O[oxh + i, b]  # posterior residual (MATLAB form)
-    for i in range(p):
-        for b in range(lanes):
-            if C[3, b] != 0.0:
-                acc = 0.0
-                for j in range(n):
-                    acc += O[oKt + i * n + j, b] * T[tr + j, b]
-                O[oth + i, b] = X[sth + i, b] - acc
-            else:
+    # Which lanes use the MATLAB form: when none does (the default), the loops below have no
+    # per-lane branch, and vectorise (measured on (2, 6): 50 and 28 ns a row less).
+    matlab_any = False
+    for b in range(lanes):
+        if C[3, b] != 0.0:
+            matlab_any = True
+    if matlab_any:
+        for i in range(n):
+            for b in range(lanes):
+                T[tr + i, b] = Yb[i, b] - O[oxh + i, b]  # posterior residual (MATLAB form)
+        for i in range(p):
+            for b in range(lanes):
+                if C[3, b] != 0.0:
+                    acc = 0.0
+                    for j in range(n):
+                        acc += O[oKt + i * n + j, b] * T[tr + j, b]
+                    O[oth + i, b] = X[sth + i, b] - acc
+                else:
+                    O[oth + i, b] = X[sth + i, b] - T[tkte + i, b]
+                O[othp + i, b] = O[oth + i, b]
+    else:
+        for i in range(p):
+            for b in range(lanes):
                 O[oth + i, b] = X[sth + i, b] - T[tkte + i, b]
-            O[othp + i, b] = O[oth + i, b]
+                O[othp + i, b] = O[oth + i, b]
 
     # Prediction: x̂⁻ ← x̂ + Ψ θ̂ ;  Γ ← Γ⁺ − Ψ
     for i in range(n):
@@ -302,10 +314,6 @@ def _step_block(
                 O[oPx + j * n + i, b] = a
 
     # Pθ − Kθ (Γ Pθ)   [MATLAB form: Γ⁺ Pθ]
-    matlab_any = False
-    for b in range(lanes):
-        if C[3, b] != 0.0:
-            matlab_any = True
     if matlab_any:
         for i in range(n):
             for j in range(p):
@@ -326,10 +334,14 @@ def _step_block(
                 O[r, b] = 0.0
             for k in range(n):
                 kt = oKt + i * n + k
-                for b in range(lanes):
-                    if C[3, b] != 0.0:
-                        O[r, b] += O[kt, b] * T[tGpP + k * p + j, b]
-                    else:
+                if matlab_any:
+                    for b in range(lanes):
+                        if C[3, b] != 0.0:
+                            O[r, b] += O[kt, b] * T[tGpP + k * p + j, b]
+                        else:
+                            O[r, b] += O[kt, b] * T[tGP + k * p + j, b]
+                else:
+                    for b in range(lanes):
                         O[r, b] += O[kt, b] * T[tGP + k * p + j, b]
             if i == j:
                 for b in range(lanes):
@@ -372,7 +384,7 @@ def _step_block(
     for i in range(p):
         for b in range(lanes):
             d = O[oPt + i * p + i, b]
-            O[ostd + i, b] = np.sqrt(d) if d > 0.0 else 0.0
+            O[ostd + i, b] = np.sqrt(d if d > 0.0 else 0.0)  # (a select and a sqrt: vectorises)
 
     # NIS = eᵀ (Px + Rx + Γ Pθ Γᵀ)⁻¹ e with this step's priors.
     _lu_factor(T, tM, n, lanes, st, STATUS_SINGULAR_INNOVATION)
@@ -394,9 +406,34 @@ def _step_block(
     for r in range(O.shape[0]):
         for b in range(lanes):
             T[t_nonfinite, b] += O[r, b] - O[r, b]
+    every_lane = True
     for b in range(lanes):
         if st[b] == 0 and T[t_nonfinite, b] != 0.0:
             st[b] = STATUS_NOT_FINITE_RESULT
+        if st[b] != 0:
+            every_lane = False
+    if every_lane:
+        # The common case, row by row over the lanes, which vectorises: the lane-by-lane
+        # copy below strides through X and O and was a quarter of the block step's time
+        # ((2, 6), measured: 424 → 313 ns a row without it).
+        for i in range(n):
+            for b in range(lanes):
+                X[sx + i, b] = O[oxp + i, b]
+        for i in range(p):
+            for b in range(lanes):
+                X[sth + i, b] = O[oth + i, b]
+        for i in range(nn):
+            for b in range(lanes):
+                X[sPx + i, b] = O[oPx + i, b]
+        for i in range(p * p):
+            for b in range(lanes):
+                X[sPt + i, b] = O[oPt + i, b]
+        for i in range(np_):
+            for b in range(lanes):
+                X[sG + i, b] = O[oG + i, b]
+        for b in range(lanes):
+            X[scr, b] = T[t_credit, b]
+        return
     for b in range(lanes):
         if st[b] == 0:
             for i in range(n):
@@ -1062,6 +1099,7 @@ def _step_run_range(  # pragma: no cover - compiled
         n, p, states.shape[1], cfgs.shape[1], full_outputs, n_scratch, width
     )
     ls, lc, lo = states.shape[1], cfgs.shape[1], cols.shape[0]
+    rows = np.empty(width, dtype=np.int64)  # each lane's row in this step
     for start in range(first, last, width):
         lanes = min(width, last - start)
         for b in range(lanes):
@@ -1080,15 +1118,19 @@ def _step_run_range(  # pragma: no cover - compiled
                     break
                 active -= 1
             for b in range(active):
-                row = run_starts[order[start + b]] + step
-                for i in range(n):
-                    Yb[i, b] = Y[row, i]
-                    for j in range(p):
-                        Pb[i * p + j, b] = Psi[row, i, j]
+                rows[b] = run_starts[order[start + b]] + step
                 st[b] = 0
+            # Element by element over the lanes (a gather from rows): row by row, each of
+            # its n (p + 1) elements went to a line of its own (measured: ≈ 40 ns a row more).
+            for i in range(n):
+                for b in range(active):
+                    Yb[i, b] = Y[rows[b], i]
+                for j in range(p):
+                    for b in range(active):
+                        Pb[i * p + j, b] = Psi[rows[b], i, j]
             _step_block(n, p, off, X, C, Yb, Pb, O, T, st, active)
             for b in range(active):
-                row = run_starts[order[start + b]] + step
+                row = rows[b]
                 status[row] = st[b]
                 for k in range(lo):
                     outs[row, k] = O[cols[k], b]
