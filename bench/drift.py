@@ -83,7 +83,7 @@ def run_fleet(trajs: list[Trajectory], config: DriftConfig, chunk: int = 10,
         bounds = np.arange(0, k * B + 1, B)
         step = bank.step_rounds(rows_slots, rows_Y, rows_Psi, bounds)
         seq = np.repeat(np.arange(a, b), B)
-        for ev in drift.update(bank, rows_slots, step, seq, t[seq], rows_Y, rows_Psi):
+        for ev in drift.update(bank, rows_slots, step, seq, t[seq], rows_Y):
             events[index[ev.slot]].append(ev)
         if record_theta:
             theta[:, a:b] = step.theta_hat.reshape(k, B, p).transpose(1, 0, 2)

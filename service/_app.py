@@ -1198,16 +1198,16 @@ def _warm_up() -> None:
     drift = DriftBank(1, 1, 2)  # the detectors' compiled loop too
     for slot in slots:
         drift.configure(slot, DriftConfig())
-    drift.update(bank, step.slots, step, np.zeros(2, dtype=np.int64), np.zeros(2), Y, Psi)
+    drift.update(bank, step.slots, step, np.zeros(2, dtype=np.int64), np.zeros(2), Y)
     one = bank.step_runs_unchecked(rows[:1], Y[:1], Psi[:1], runs[:2])
-    drift.update_unchecked(bank, one.slots, one, np.zeros(1), np.zeros(1), Y[:1], Psi[:1])
+    drift.update_unchecked(bank, one.slots, one, np.zeros(1), np.zeros(1), Y[:1])
     bank.step(slots, Y, Psi)
     bank.get(slots[0]).step(np.zeros(1), np.zeros((1, 1)))
     singles.warm_up(bank, drift, slots[0])  # the micro-batches of single samples
     if PARTS > 1:  # the kernels that split large micro-batches over the cores
         one_part = np.array([0, 2], dtype=np.int64)
         step = bank.step_runs_unchecked(rows, Y, Psi, runs, one_part)
-        drift.update_unchecked(bank, step.slots, step, np.zeros(2), np.zeros(2), Y, Psi,
+        drift.update_unchecked(bank, step.slots, step, np.zeros(2), np.zeros(2), Y,
                                runs[one_part])
 
 

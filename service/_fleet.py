@@ -1438,7 +1438,7 @@ class Fleet:
         result.applied += int(done.shape[0])
         # Last, once the samples are fully booked: detection only adds to what is published.
         for event in group.drift.update_unchecked(
-                group.bank, slots, step, seq.astype(np.float64), t, Y, Psi,
+                group.bank, slots, step, seq.astype(np.float64), t, Y,
                 None if parts is None else runs[parts]):
             self._alert(group.plants[event.slot], event, result.out)
 

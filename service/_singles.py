@@ -87,7 +87,7 @@ def step_singles(  # pragma: no cover - compiled
 
     Outputs, each of K rows, row i being the i-th row in slot order: `order` (its index in
     the arguments), `outs` (its stream output row, `columns` of the kernel's; `starts`: where
-    x_hat, theta_hat, theta_std, innovation, nis, Gamma, K_x begin in it), `status` (the
+    x_hat, theta_hat, theta_std, innovation, nis, Gamma_prior begin in it), `status` (the
     kernel's), `events` / `stats` / `scores` (the detector's), `publish` (the rows to publish
     in ``publish[:count]``). Returns (count, whether the detector has any event: 0 or 1, how
     many rows the kernel refused), or `REFUSED` (nothing changed) for a micro-batch that needs
@@ -113,8 +113,8 @@ def step_singles(  # pragma: no cover - compiled
     runs = np.arange(K + 1)
     _kernel.step_bank_runs(n, p, offsets, states, configs, run_slots, runs, runs[:K], Ys,
                            Psis, outs, columns, status, n_scratch)
-    o_x, o_th, o_sd, o_in, o_nis, o_g, o_k = (starts[0], starts[1], starts[2], starts[3],
-                                              starts[4], starts[5], starts[6])
+    o_x, o_th, o_sd, o_in, o_nis, o_g = (starts[0], starts[1], starts[2], starts[3],
+                                         starts[4], starts[5])
     ok = np.empty(K, dtype=np.bool_)
     refused = 0
     due = np.zeros(K, dtype=np.bool_)
@@ -157,19 +157,16 @@ def step_singles(  # pragma: no cover - compiled
         last_publish[run_slots[publish[c]]] = now
     innov = np.empty((K, n))
     gamma = np.empty((K, n, p))
-    gain = np.empty((K, n, n))
     theta_hat = np.empty((K, p))
     for i in range(K):
         for j in range(n):
             innov[i, j] = outs[i, o_in + j]
             for q in range(p):
                 gamma[i, j, q] = outs[i, o_g + j * p + q]
-            for q in range(n):
-                gain[i, j, q] = outs[i, o_k + j * n + q]
         for j in range(p):
             theta_hat[i, j] = outs[i, o_th + j]
-    _drift._update_rows(n, p, drift_states, drift_configs, run_slots, ok, innov, gamma, gain,
-                        Psis, theta_hat, seq_f, t_s, events, stats, scores)
+    _drift._update_rows(n, p, drift_states, drift_configs, run_slots, ok, innov, gamma,
+                        theta_hat, seq_f, t_s, events, stats, scores)
     any_event = 0
     for i in range(K):
         if events[i] != 0:

@@ -499,7 +499,7 @@ def test_stream_result_holds_exactly_the_stream_fields() -> None:
     assert isinstance(got, StreamStepResult)
     shapes = {name: getattr(got, name).shape for name in STREAM_FIELDS}
     assert shapes == {"x_hat": (6, N), "theta_hat": (6, P), "theta_std": (6, P),
-                      "innovation": (6, N), "nis": (6,), "Gamma": (6, N, P), "K_x": (6, N, N)}
+                      "innovation": (6, N), "nis": (6,), "Gamma_prior": (6, N, P)}
 
 
 def test_step_runs_bad_row_mid_run() -> None:

@@ -76,7 +76,7 @@ class Fleet:
             Psi = self.Psi[a:b].reshape(m * B, n, p)
             step = self.bank.step_rounds(slots, Y, Psi, np.arange(0, m * B + 1, B))
             seq = np.repeat(np.arange(a, b), B)
-            for ev in self.drift.update(self.bank, slots, step, seq, self.t[seq], Y, Psi):
+            for ev in self.drift.update(self.bank, slots, step, seq, self.t[seq], Y):
                 self.events[list(self.slots).index(ev.slot)].append(ev)
             self.theta[:, a:b] = step.theta_hat.reshape(m, B, p).transpose(1, 0, 2)
         self.k = until
@@ -136,11 +136,11 @@ def test_update_does_not_mutate_its_inputs(detector: str, drift_traj: Trajectory
     slots = fleet.slots.copy()
     Y, Psi = fleet.Y[1200:1201, 0].copy(), fleet.Psi[1200:1201, 0].copy()
     step = fleet.bank.step(slots, Y, Psi)
-    saved = {name: np.array(getattr(step, name)) for name in ("innovation", "Gamma", "K_x",
-                                                               "theta_hat", "x_hat")}
+    saved = {name: np.array(getattr(step, name)) for name in (
+        "innovation", "Gamma_prior", "Gamma", "K_x", "theta_hat", "x_hat")}
     seq, t = np.array([1200]), np.array([1.2])
     copies = (slots.copy(), Y.copy(), Psi.copy(), seq.copy(), t.copy())
-    fleet.drift.update(fleet.bank, slots, step, seq, t, Y, Psi)
+    fleet.drift.update(fleet.bank, slots, step, seq, t, Y)
     for before, after in zip(copies, (slots, Y, Psi, seq, t), strict=True):
         assert np.array_equal(before, after)
     for name, value in saved.items():
@@ -185,10 +185,10 @@ def test_bad_arguments_are_refused_without_state_change(drift_traj: Trajectory) 
     step = fleet.bank.step(fleet.slots, fleet.Y[100, :1], fleet.Psi[100, :1])
     with pytest.raises(InvalidArgumentError):
         fleet.drift.update(fleet.bank, fleet.slots, step, np.array([1.5]), np.array([0.1]),
-                           fleet.Y[100, :1], fleet.Psi[100, :1])
+                           fleet.Y[100, :1])
     with pytest.raises(InvalidArgumentError):
         fleet.drift.update(fleet.bank, fleet.slots, step, np.array([100]), np.array([0.1]),
-                           fleet.Y[100, :1], fleet.Psi[100, :1, :, :3])
+                           fleet.Y[100, :1, :1])
     with pytest.raises(InvalidArgumentError):
         fleet.drift.configure(slot, "cusum")  # type: ignore[arg-type]
     with pytest.raises(InvalidArgumentError):

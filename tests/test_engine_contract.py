@@ -983,6 +983,28 @@ def test_bank_matches_single_plant_steps_bit_for_bit(bank_versus_single: dict[st
     assert bank_versus_single["final_equal"]
 
 
+def test_bank_gamma_prior_is_the_gamma_each_step_started_from() -> None:
+    """`Gamma_prior` (what the drift detector's score uses) is the plant's Γ before the step,
+    bit for bit, on the kernel and on the reference path (safeguards off) alike; `Gamma`
+    is the next step's."""
+    n, p, B = 2, 6, 12
+    rng = np.random.default_rng(31)
+    bank = ObserverBank(n, p)
+    plants = [_mixed_plant(rng, n, p) for _ in range(B)]
+    assert {plant.safeguards for plant in plants} == {True, False}
+    slots = [bank.add(plant) for plant in plants]
+    previous = None
+    for _ in range(4):
+        before = np.array([bank.get(slot).Gamma for slot in slots])
+        result = bank.step(slots, rng.normal(size=(B, n)), 0.1 * rng.normal(size=(B, n, p)))
+        assert result.ok.all()
+        assert np.array_equal(result.Gamma_prior, before)
+        if previous is not None:
+            assert np.array_equal(result.Gamma_prior, previous)
+        assert not np.array_equal(result.Gamma, result.Gamma_prior)
+        previous = result.Gamma.copy()
+
+
 def test_bank_matches_single_plant_across_blocks() -> None:
     """More plants than one compiled block (64), all configurations mixed, (3, 10)."""
     n, p, B = 3, 10, 150

@@ -85,8 +85,10 @@ class KernelArrays(NamedTuple):
 class BankStepResult:
     """Outputs of one bank step, row r for ``slots[r]``; arrays are fresh (never bank state).
 
-    Fields are those of `ObserverState` with a leading axis of length m. Rows whose plant was
-    rejected hold NaN; `ok` tells them apart and `errors` says why, keyed by slot.
+    Fields are those of `ObserverState` with a leading axis of length m, and `Gamma_prior`,
+    the Γ each row's step started from (the state's Γ before it; `Gamma` is the next one),
+    which `DriftBank.update` reads. Rows whose plant was rejected hold NaN; `ok` tells them
+    apart and `errors` says why, keyed by slot.
     """
 
     slots: np.ndarray
@@ -104,6 +106,7 @@ class BankStepResult:
     theta_std: np.ndarray
     nis: np.ndarray
     forgetting: np.ndarray
+    Gamma_prior: np.ndarray
     errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
     row_errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
 
@@ -117,7 +120,7 @@ class BankStepResult:
 class StreamStepResult:
     """What `ObserverBank.step_runs_unchecked` returns: the `BankStepResult` fields a streaming
     caller reads from each row (`_layout.STREAM_FIELDS`), with the same values; the
-    covariances, Kθ and the predictions are not written out."""
+    covariances, the gains, the next Γ and the predictions are not written out."""
 
     slots: np.ndarray
     ok: np.ndarray
@@ -126,8 +129,7 @@ class StreamStepResult:
     theta_std: np.ndarray
     innovation: np.ndarray
     nis: np.ndarray
-    Gamma: np.ndarray
-    K_x: np.ndarray
+    Gamma_prior: np.ndarray
     errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
     row_errors: dict[int, InvalidArgumentError | NumericalError] = field(default_factory=dict)
 
@@ -148,7 +150,7 @@ class ObserverBank:
         self._offsets = self._layout.offsets()
         # (name, start, stop, shape) of each output column block, computed once: building them
         # per call was most of a small bank's step time (~13 np.prod calls).
-        self._output_blocks = _blocks(self._layout.output_fields())
+        self._output_blocks = _blocks(self._layout.bank_fields())
         self._stream_blocks = _blocks(self._layout.stream_fields())
         self._all_columns = np.arange(self._layout.output_size, dtype=np.int64)
         self._stream_columns = self._layout.stream_columns()

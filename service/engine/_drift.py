@@ -279,62 +279,13 @@ _jit = nb.njit(cache=True, error_model="numpy", nogil=True)
 
 
 @_jit
-def _prior_gamma(Kx: np.ndarray, Gout: np.ndarray, Psi: np.ndarray, G: np.ndarray,
-                 A: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """Γ(k) from the step's outputs: Γ(k+1) = (I − Kx) Γ(k) − Ψ(k), solved for Γ(k) by Gauss
-    elimination with partial pivoting (I − Kx = Rx (Px + Rx)⁻¹ is well conditioned). Saves
-    storing Γ per plant."""
-    n, p = G.shape
-    for i in range(n):
-        for j in range(n):
-            A[i, j] = (1.0 if i == j else 0.0) - Kx[i, j]
-        for j in range(p):
-            G[i, j] = Gout[i, j] + Psi[i, j]
-    for k in range(n):
-        piv = k
-        for i in range(k + 1, n):
-            if abs(A[i, k]) > abs(A[piv, k]):
-                piv = i
-        if not abs(A[piv, k]) > 0.0:
-            return False
-        if piv != k:
-            for j in range(n):
-                A[k, j], A[piv, j] = A[piv, j], A[k, j]
-            for j in range(p):
-                G[k, j], G[piv, j] = G[piv, j], G[k, j]
-        for i in range(k + 1, n):
-            f = A[i, k] / A[k, k]
-            for j in range(k, n):
-                A[i, j] -= f * A[k, j]
-            for j in range(p):
-                G[i, j] -= f * G[k, j]
-    for k in range(n - 1, -1, -1):
-        for j in range(p):
-            acc = G[k, j]
-            for i in range(k + 1, n):
-                acc -= A[k, i] * G[i, j]
-            G[k, j] = acc / A[k, k]
-    return True
-
-
-@_jit
-def _finite(A: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """Every element of the 2-D `A` is finite."""
-    for i in range(A.shape[0]):
-        for j in range(A.shape[1]):
-            if not math.isfinite(A[i, j]):
-                return False
-    return True
-
-
-@_jit
 def _update_rows(  # pragma: no cover - compiled
     n: int, p: int, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray, ok: np.ndarray,
-    innov: np.ndarray, Gout: np.ndarray, Kx: np.ndarray, Psi: np.ndarray, theta: np.ndarray,
-    seq: np.ndarray, t: np.ndarray, events: np.ndarray, stat_out: np.ndarray,
-    scores_out: np.ndarray,
+    innov: np.ndarray, gamma: np.ndarray, theta: np.ndarray, seq: np.ndarray, t: np.ndarray,
+    events: np.ndarray, stat_out: np.ndarray, scores_out: np.ndarray,
 ) -> None:
-    """The detector recursion of the module docstring over the rows, in order."""
+    """The detector recursion of the module docstring over the rows, in order; gamma[r] is
+    the Γ(k) row r's step started from (`BankStepResult.Gamma_prior`)."""
     K = GLR_BLOCKS
     o_ve = _S_SCALARS
     o_M = o_ve + n
@@ -345,8 +296,6 @@ def _update_rows(  # pragma: no cover - compiled
     o_TV = o_TR + p
     o_TB = o_TV + p
     o_D = o_TB + p  # detector accumulators
-    G = np.empty((n, p))
-    A = np.empty((n, n))
     z = np.empty(p)
     inv_var = np.empty(n)
     white = np.empty(n)
@@ -356,14 +305,13 @@ def _update_rows(  # pragma: no cover - compiled
         s = slots[r]
         X = states[s]
         c = cfgs[s]
-        if c[_C_ENABLED] == 0.0 or not ok[r] or not _finite(Psi[r]):
+        if c[_C_ENABLED] == 0.0 or not ok[r]:
             continue
         if X[_S_HOLD] > 0.0:
             X[_S_HOLD] -= 1.0
             if X[_S_HOLD] == 0.0:
                 events[r] = EV_HOLD_OVER
-        if not _prior_gamma(Kx[r], Gout[r], Psi[r], G, A):
-            continue
+        G = gamma[r]
         beta = c[_C_BETA]
         bs = 1.0 - 1.0 / c[_C_TS]
         clip2 = c[_C_CLIP] * c[_C_CLIP]
@@ -547,17 +495,16 @@ def _update_rows(  # pragma: no cover - compiled
 @nb.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
 def _update_parts(  # pragma: no cover - compiled
     n: int, p: int, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray, ok: np.ndarray,
-    innov: np.ndarray, Gout: np.ndarray, Kx: np.ndarray, Psi: np.ndarray, theta: np.ndarray,
-    seq: np.ndarray, t: np.ndarray, events: np.ndarray, stat_out: np.ndarray,
-    scores_out: np.ndarray, parts: np.ndarray,
+    innov: np.ndarray, gamma: np.ndarray, theta: np.ndarray, seq: np.ndarray, t: np.ndarray,
+    events: np.ndarray, stat_out: np.ndarray, scores_out: np.ndarray, parts: np.ndarray,
 ) -> None:
     """`_update_rows` over the row ranges parts[q]:parts[q+1], concurrently: no plant has
     rows in two ranges, so each range runs in order on a thread of its own (`_parallel.py`)."""
     for q in nb.prange(parts.shape[0] - 1):
         a, b = parts[q], parts[q + 1]
         if b > a:
-            _update_rows(n, p, states, cfgs, slots[a:b], ok[a:b], innov[a:b], Gout[a:b],
-                         Kx[a:b], Psi[a:b], theta[a:b], seq[a:b], t[a:b], events[a:b],
+            _update_rows(n, p, states, cfgs, slots[a:b], ok[a:b], innov[a:b], gamma[a:b],
+                         theta[a:b], seq[a:b], t[a:b], events[a:b],
                          stat_out[a:b], scores_out[a:b])
 
 
@@ -680,8 +627,7 @@ class DriftBank:
 
     def update(self, bank: ObserverBank, slots: np.ndarray,
                step: BankStepResult | StreamStepResult,
-               seq: np.ndarray, t: np.ndarray, Y: np.ndarray, Psi: np.ndarray
-               ) -> list[DriftEvent]:
+               seq: np.ndarray, t: np.ndarray, Y: np.ndarray) -> list[DriftEvent]:
         """Run detection on the rows of `step` (rows in round order, as given to
         `ObserverBank.step_rounds` / `step`) and apply each alarmed plant's action to `bank`.
 
@@ -689,7 +635,7 @@ class DriftBank:
             bank: the ObserverBank that produced `step` (actions change it).
             slots: (m,) the slots of the rows. step: the step's result.
             seq: (m,) integer sample numbers; t: (m,) sample times.
-            Y: (m, n) the measurements; Psi: (m, n, p) the regressors of the rows.
+            Y: (m, n) the measurements of the rows.
         Returns:
             The alarm and cleared events, in row order.
         """
@@ -713,39 +659,37 @@ class DriftBank:
             raise InvalidArgumentError("seq", f"{m} integers", f"{seq_arr!r}"[:120])
         t_arr = as_array(t, "t", (m,))
         Y_arr = as_array(Y, "Y", (m, n))
-        Psi_arr = as_array(Psi, "Psi", (m, n, p))
         if not np.isfinite(t_arr).all():
             raise InvalidArgumentError("t", "finite times", "a non-finite value")
         return self.update_unchecked(bank, slot_arr.astype(np.int64), step,
-                                     seq_arr.astype(np.float64), t_arr, Y_arr, Psi_arr)
+                                     seq_arr.astype(np.float64), t_arr, Y_arr)
 
     def update_unchecked(self, bank: ObserverBank, slots: np.ndarray,
                          step: BankStepResult | StreamStepResult,
-                         seq: np.ndarray, t: np.ndarray, Y: np.ndarray, Psi: np.ndarray,
+                         seq: np.ndarray, t: np.ndarray, Y: np.ndarray,
                          parts: np.ndarray | None = None) -> list[DriftEvent]:
         """`update` without its argument checks, for a caller that built every array itself
         in the checked forms: `slots` int64 (the step's), `seq` float64, `t` (m,) finite,
-        `Y` (m, n), `Psi` (m, n, p), all float64 (the Fleet: its micro-batches are small,
+        `Y` (m, n), all float64 (the Fleet: its micro-batches are small,
         and the checks cost ≈ 20 µs each time). `parts`: int64 row bounds of groups of rows
         that share no plant, to run concurrently (see `_parallel.py`); None: one loop."""
         n, p = self._n, self._p
-        slot_arr, seq_arr, t_arr, Y_arr, Psi_arr = slots, seq, t, Y, Psi
+        slot_arr, seq_arr, t_arr, Y_arr = slots, seq, t, Y
         m = int(slot_arr.shape[0])
         events = np.zeros(m, dtype=np.int64)
         stats = np.zeros(m)
         scores = np.zeros((m, p))
         # The loop reads row r of the step's arrays only when ok[r] (refused rows may hold
-        # anything), and skips a row whose Ψ is not finite (a caller's Ψ need not be the
-        # one the bank stepped: the kernel refuses such rows itself, the reference path not).
+        # anything).
         ok = step.ok
         if parts is None:
             _update_rows(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
-                         step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
-                         events, stats, scores)
+                         step.Gamma_prior, step.theta_hat, seq_arr, t_arr, events, stats,
+                         scores)
         else:
             _update_parts(n, p, self._states, self._cfgs, slot_arr, ok, step.innovation,
-                          step.Gamma, step.K_x, Psi_arr, step.theta_hat, seq_arr, t_arr,
-                          events, stats, scores, parts)
+                          step.Gamma_prior, step.theta_hat, seq_arr, t_arr, events, stats,
+                          scores, parts)
         if not events.any():  # the common case: nothing to report or undo
             return []
         return self.report(bank, slot_arr, events, scores, ok, step.theta_hat, step.x_hat,

@@ -135,8 +135,8 @@ def _step_block(
     sx, sth, sPx, sPt, sG, scr = off[0], off[1], off[2], off[3], off[4], off[5]
     cRx, cRt = off[6], off[7]
     oxh, oxp, oth, othp, oPx, oPt = off[8], off[9], off[10], off[11], off[12], off[13]
-    oG, oKx, oKt, oe, ostd, onis, ofg = (
-        off[14], off[15], off[16], off[17], off[18], off[19], off[20]
+    oG, oKx, oKt, oe, ostd, onis, ofg, oGk = (
+        off[14], off[15], off[16], off[17], off[18], off[19], off[20], off[21]
     )
     nn, np_ = n * n, n * p
     # Scratch rows in T.
@@ -161,6 +161,9 @@ def _step_block(
         for b in range(lanes):
             if not np.isfinite(Pb[i, b]) and st[b] == 0:
                 st[b] = STATUS_PSI_NOT_FINITE
+    for i in range(np_):  # Γ(k), which the drift detector's score needs
+        for b in range(lanes):
+            O[oGk + i, b] = X[sG + i, b]
 
     # Kx = Px (Px + Rx)⁻¹: factor (Px + Rx)ᵀ and solve Sᵀ Kx[i, :]ᵀ = Px[i, :]ᵀ row by row.
     for i in range(n):
@@ -511,8 +514,8 @@ def _step_plant(
     sx, sth, sPx, sPt, sG, scr = off[0], off[1], off[2], off[3], off[4], off[5]
     cRx, cRt = off[6], off[7]
     oxh, oxp, oth, othp, oPx, oPt = off[8], off[9], off[10], off[11], off[12], off[13]
-    oG, oKx, oKt, oe, ostd, onis, ofg = (
-        off[14], off[15], off[16], off[17], off[18], off[19], off[20]
+    oG, oKx, oKt, oe, ostd, onis, ofg, oGk = (
+        off[14], off[15], off[16], off[17], off[18], off[19], off[20], off[21]
     )
     nn, np_ = n * n, n * p
     # Scratch in T: three n × p blocks, three n × n systems, then vectors.
@@ -535,6 +538,8 @@ def _step_plant(
     if bad:
         return STATUS_PSI_NOT_FINITE
     status = STATUS_OK
+    for i in range(np_):  # Γ(k), which the drift detector's score needs
+        O[oGk + i] = X[sG + i]
 
     # 2-D views, made once. A[i, j] with i fixed in the inner loop is a plain vector loop to
     # LLVM, where A[base + j] is not (numba's negative-index fix-up stays in the loop) and a
@@ -1094,7 +1099,7 @@ def _step_run_range(  # pragma: no cover - compiled
     if last <= first:
         return
     width = min(BLOCK, last - first)
-    full_outputs = off[21]  # (`Layout.offsets`: the full output row's size comes last)
+    full_outputs = off[22]  # (`Layout.offsets`: the full output row's size comes last)
     X, C, O, Yb, Pb, T, st = _workspace(
         n, p, states.shape[1], cfgs.shape[1], full_outputs, n_scratch, width
     )

@@ -32,9 +32,9 @@ VARIANT_MATLAB = 1
 
 
 # The outputs a streaming caller reads from each row (the Fleet: what a ParamUpdate carries,
-# and what the drift detector needs), of the 13 the kernel computes. At (2, 6) they are 33 of
-# the 94 floats of an output row: the covariances and Kθ of every row are not written out.
-STREAM_FIELDS = ("x_hat", "theta_hat", "theta_std", "innovation", "nis", "Gamma", "K_x")
+# and what the drift detector needs), of the 14 the kernel computes. At (2, 6) they are 29 of
+# the 106 floats of an output row: the covariances and Kθ of every row are not written out.
+STREAM_FIELDS = ("x_hat", "theta_hat", "theta_std", "innovation", "nis", "Gamma_prior")
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +69,7 @@ class Layout:
     o_theta_std: int
     o_nis: int
     o_forgetting: int
+    o_Gamma_prior: int
     output_size: int
 
     def output_fields(self) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
@@ -90,11 +91,18 @@ class Layout:
             ("forgetting", self.o_forgetting, ()),
         )
 
+    def bank_fields(self) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
+        """`output_fields` and the Γ the step started from, Γ(k) (the state's before the
+        step): a bank step's outputs (`BankStepResult`). The drift detector's score needs
+        Γ(k); from the step's other outputs it would take solving (I − Kx) Γ(k) = Γ + Ψ, a
+        third of the detector's time at (2, 6)."""
+        return (*self.output_fields(), ("Gamma_prior", self.o_Gamma_prior, (self.n, self.p)))
+
     def stream_fields(self) -> tuple[tuple[str, int, tuple[int, ...]], ...]:
         """(name, offset, shape) of the `STREAM_FIELDS` in a stream output row, which holds
         just those blocks, one after the other."""
         blocks, at = [], 0
-        named = {name: shape for name, _, shape in self.output_fields()}
+        named = {name: shape for name, _, shape in self.bank_fields()}
         for name in STREAM_FIELDS:
             blocks.append((name, at, named[name]))
             at += math.prod(named[name])
@@ -103,7 +111,7 @@ class Layout:
     def stream_columns(self) -> np.ndarray:
         """int64: for each column of a stream output row, its column in the full output row
         (what the kernel copies out of its full outputs)."""
-        starts = {name: start for name, start, _ in self.output_fields()}
+        starts = {name: start for name, start, _ in self.bank_fields()}
         return np.concatenate([
             np.arange(starts[name], starts[name] + math.prod(shape), dtype=np.int64)
             for name, _, shape in self.stream_fields()
@@ -118,7 +126,8 @@ class Layout:
                 self.s_credit, self.c_R_x, self.c_R_theta,
                 self.o_x_hat, self.o_x_pred, self.o_theta_hat, self.o_theta_pred, self.o_P_x,
                 self.o_P_theta, self.o_Gamma, self.o_K_x, self.o_K_theta, self.o_innovation,
-                self.o_theta_std, self.o_nis, self.o_forgetting, self.output_size,
+                self.o_theta_std, self.o_nis, self.o_forgetting, self.o_Gamma_prior,
+                self.output_size,
             ],
             dtype=np.int64,
         )
@@ -147,7 +156,7 @@ def layout(n: int, p: int) -> Layout:
     sizes = {
         "o_x_hat": n, "o_x_pred": n, "o_theta_hat": p, "o_theta_pred": p, "o_P_x": nn,
         "o_P_theta": pp, "o_Gamma": np_, "o_K_x": nn, "o_K_theta": np_, "o_innovation": n,
-        "o_theta_std": p, "o_nis": 1, "o_forgetting": 1,
+        "o_theta_std": p, "o_nis": 1, "o_forgetting": 1, "o_Gamma_prior": np_,
     }
     outputs = {name: take(size) for name, size in sizes.items()}
     return Layout(

@@ -85,7 +85,7 @@ def step_plain(lay: Layout, state: np.ndarray, cfg: np.ndarray, y: np.ndarray,
         ("o_x_hat", x_hat), ("o_x_pred", x_pred), ("o_theta_hat", theta_hat),
         ("o_theta_pred", theta_hat), ("o_P_x", Px_next), ("o_P_theta", Pt_next),
         ("o_Gamma", G_next), ("o_K_x", K_x), ("o_K_theta", K_t), ("o_innovation", innovation),
-        ("o_theta_std", theta_std),
+        ("o_theta_std", theta_std), ("o_Gamma_prior", G),
     ):
         start = getattr(lay, name)
         out[start : start + value.size] = value.ravel()
