@@ -43,7 +43,12 @@ What is measured, per device mode:
    end-to-end rate N / (t_all_applied - t_first_sent), which is printed in any case.
    queue_dropped and samples_rejected must stay 0.
 3. SampleBatches of 100 samples to 1,000 of the plants: samples applied per second,
-   end-to-end (a batch run is only a few micro-batches, too few steps for a slope).
+   end-to-end (a batch run is only a few micro-batches, too few steps for a slope). As many
+   runs as the single-sample rows, and their median: the first run of a mode comes after a
+   calm spell in which the service handed its freed heap back (`service._app._Trim`), and
+   it faults in anew the pages that hold the ~250 MB the devices send ahead (measured: ≈ 80,000
+   page faults and 0.5–0.9 s more service CPU than the next run, 0.78–1.07M against
+   1.09–1.6M samples/s; with two runs their median was the mean of a cold and a warm one).
 4. Latency: the publisher paces single Samples at half the rate of (2) round-robin over all
    plants, with ``t = time.time()`` at send; a subscriber process on ``…/params/plant/*``
    records time.time() - update.t for every ParamUpdate (default schedule: every 10th sample,
@@ -89,7 +94,7 @@ Registration (gets on ``…/register``, 32 in flight, before any device connects
 information, and the service's log is scanned for warnings and errors.
 
 Sizes (full / --quick): 10,000 / 2,000 plants; N = 200,000 / 100,000 single samples, 3 / 1
-runs per device mode; batches: 1,000 plants x 20 / 4 batches x 100 samples, 2 / 1 runs; latency
+runs per device mode; batches: 1,000 plants x 20 / 4 batches x 100 samples, 3 / 1 runs; latency
 3 / 1 phases of 10 / 3 s. Runs in the table are medians with the (min-max) of the runs. ``--tiny``
 (100 plants, N = 500, 20 plants x 1 batch, 0.5 s latency phases, 1 run each; ~15 s) only proves
 that every process starts, measures and stops: its figures are far from the targets' scenario
@@ -503,7 +508,7 @@ class Bench:
         params.wait("ready", 60.0)
         self.single(svc, pub, undeclared, True, args.repeats, self.per_plant, 0.02)
         self.latency(svc, pub, params, undeclared)
-        self.batches(svc, pub, undeclared, max(1, args.repeats - 1), args.batches, 0.02)
+        self.batches(svc, pub, undeclared, args.repeats, args.batches, 0.02)
         pub.stop()
 
         # 5. model gets with no device connected
@@ -519,7 +524,7 @@ class Bench:
         self.latency(svc, pub, params, declared, floor)
         for child in (floor.params, floor.pub, floor.relay):
             child.stop()
-        self.batches(svc, pub, declared, max(1, args.repeats - 1), args.batches, 0.02)
+        self.batches(svc, pub, declared, args.repeats, args.batches, 0.02)
         pub.stop()
         params.stop()
 
@@ -566,7 +571,7 @@ class Bench:
             f"{P:,} plants of ({N_STATES}, {N_PARAMS}). Single-sample rates are the median "
             f"(min-max) of {args.repeats} run(s) of {self.n_single:,} samples (the steady slope "
             f"of samples_applied, end-to-end when too few polls: the row says which), batches "
-            f"of {max(1, args.repeats - 1)} run(s) (end-to-end), "
+            f"of {args.repeats} run(s) (end-to-end), "
             f"per device mode; latency is the phase of median p99 of {args.latency_phases} "
             f"paced phase(s) of {args.latency_s:g} s at half the single rate; model get p50 of "
             f"{args.blocks} x 50 alternating gets per side.")
