@@ -415,40 +415,21 @@ def _step_block(
             st[b] = STATUS_NOT_FINITE_RESULT
         if st[b] != 0:
             every_lane = False
-    if every_lane:
-        # The common case, row by row over the lanes, which vectorises: the lane-by-lane
-        # copy below strides through X and O and was a quarter of the block step's time
-        # ((2, 6), measured: 424 → 313 ns a row without it).
-        for i in range(n):
-            for b in range(lanes):
-                X[sx + i, b] = O[oxp + i, b]
-        for i in range(p):
-            for b in range(lanes):
-                X[sth + i, b] = O[oth + i, b]
-        for i in range(nn):
-            for b in range(lanes):
-                X[sPx + i, b] = O[oPx + i, b]
-        for i in range(p * p):
-            for b in range(lanes):
-                X[sPt + i, b] = O[oPt + i, b]
-        for i in range(np_):
-            for b in range(lanes):
-                X[sG + i, b] = O[oG + i, b]
-        for b in range(lanes):
-            X[scr, b] = T[t_credit, b]
-        return
+    # Row by row over the lanes, and without a per-lane test when every lane succeeded (the
+    # common case), which vectorises: lane by lane, the copy strode through X and O and was a
+    # quarter of the block step's time ((2, 6), measured: 424 -> 313 ns a row without it).
+    for dst, src, size in ((sx, oxp, n), (sth, oth, p), (sPx, oPx, nn), (sPt, oPt, p * p),
+                           (sG, oG, np_)):
+        for i in range(size):
+            if every_lane:
+                for b in range(lanes):
+                    X[dst + i, b] = O[src + i, b]
+            else:
+                for b in range(lanes):
+                    if st[b] == 0:
+                        X[dst + i, b] = O[src + i, b]
     for b in range(lanes):
         if st[b] == 0:
-            for i in range(n):
-                X[sx + i, b] = O[oxp + i, b]
-            for i in range(p):
-                X[sth + i, b] = O[oth + i, b]
-            for i in range(nn):
-                X[sPx + i, b] = O[oPx + i, b]
-            for i in range(p * p):
-                X[sPt + i, b] = O[oPt + i, b]
-            for i in range(np_):
-                X[sG + i, b] = O[oG + i, b]
             X[scr, b] = T[t_credit, b]
 
 
