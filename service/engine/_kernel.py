@@ -1009,6 +1009,20 @@ def _workspace(n: int, p: int, ls: int, lc: int, lo: int, n_scratch: int, width:
 
 
 @_jit
+def _gather_inputs(n: int, p: int, Y: np.ndarray, Psi: np.ndarray, rows: np.ndarray,
+                   lanes: int, Yb: np.ndarray, Pb: np.ndarray) -> None:  # pragma: no cover
+    """Lane b of Yb (n) and Pb (n·p) ← Y[rows[b]], Psi[rows[b]], element by element over the
+    lanes: row by row, each of a row's n (p + 1) elements went to a line of its own (measured
+    on (2, 6) runs of 100: ≈ 40 ns a row more)."""
+    for i in range(n):
+        for b in range(lanes):
+            Yb[i, b] = Y[rows[b], i]
+        for j in range(p):
+            for b in range(lanes):
+                Pb[i * p + j, b] = Psi[rows[b], i, j]
+
+
+@_jit
 def _step_rows(  # pragma: no cover - compiled
     n: int, p: int, off: np.ndarray, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray,
     Y: np.ndarray, Psi: np.ndarray, outs: np.ndarray, status: np.ndarray, X: np.ndarray,
@@ -1019,6 +1033,7 @@ def _step_rows(  # pragma: no cover - compiled
     m = slots.shape[0]
     ls, lc, lo = states.shape[1], cfgs.shape[1], outs.shape[1]
     width = X.shape[1]
+    rows = np.empty(width, dtype=np.int64)
     for start in range(0, m, width):
         lanes = min(width, m - start)
         for b in range(lanes):
@@ -1027,11 +1042,9 @@ def _step_rows(  # pragma: no cover - compiled
                 X[k, b] = states[s, k]
             for k in range(lc):
                 C[k, b] = cfgs[s, k]
-            for i in range(n):
-                Yb[i, b] = Y[start + b, i]
-                for j in range(p):
-                    Pb[i * p + j, b] = Psi[start + b, i, j]
+            rows[b] = start + b
             st[b] = 0
+        _gather_inputs(n, p, Y, Psi, rows, lanes, Yb, Pb)
         _step_block(n, p, off, X, C, Yb, Pb, O, T, st, lanes)
         for b in range(lanes):
             r = start + b
@@ -1106,14 +1119,7 @@ def _step_run_range(  # pragma: no cover - compiled
             for b in range(active):
                 rows[b] = run_starts[order[start + b]] + step
                 st[b] = 0
-            # Element by element over the lanes (a gather from rows): row by row, each of
-            # its n (p + 1) elements went to a line of its own (measured: ≈ 40 ns a row more).
-            for i in range(n):
-                for b in range(active):
-                    Yb[i, b] = Y[rows[b], i]
-                for j in range(p):
-                    for b in range(active):
-                        Pb[i * p + j, b] = Psi[rows[b], i, j]
+            _gather_inputs(n, p, Y, Psi, rows, active, Yb, Pb)
             _step_block(n, p, off, X, C, Yb, Pb, O, T, st, active)
             for b in range(active):
                 row = rows[b]
