@@ -26,7 +26,7 @@ from service.engine import (
     SnapshotError,
     WyNDAObserver,
 )
-from service.engine._drift import state_size
+from service.engine._drift import _sum_variance, state_size
 
 
 def plain(snapshot: dict[str, Any]) -> dict[str, Any]:
@@ -210,6 +210,31 @@ def test_fit_grows_and_keeps_state(drift_traj: Trajectory) -> None:
     assert fleet.drift.capacity == 64
     assert plain(fleet.drift.snapshot(0)) == before
     assert fleet.drift.config(63) is None
+
+
+@pytest.mark.parametrize("beta", [0.9, 0.95])
+def test_glr_normalises_a_sum_by_its_exact_variance(beta: float) -> None:
+    """The GLR divides a sum of m windowed scores by the variance of such a sum. Here z is
+    a unit-variance AR(1) with coefficient β, as the β-windowed score is. The empirical
+    variance of its sums over m samples matches `_sum_variance` for short and long m. The
+    long-run form m·τc, used before, is several times too large for short sums."""
+    tau_c = (1.0 + beta) / (1.0 - beta)
+    rng = np.random.default_rng(7)
+    N = 400_000
+    e = rng.standard_normal(N) * np.sqrt(1.0 - beta * beta)
+    z = np.empty(N)
+    z[0] = rng.standard_normal()
+    for k in range(1, N):  # (a plain loop: 0.2 s)
+        z[k] = beta * z[k - 1] + e[k]
+    assert _sum_variance(1.0, beta, tau_c) == pytest.approx(1.0, rel=1e-12)
+    for m in (1, 8, 24, 72):
+        sums = z[: N // m * m].reshape(-1, m).sum(axis=1)
+        expected = _sum_variance(float(m), beta, tau_c)
+        # ≥ 5,555 sums: the variance's standard error is ≤ 2 %; 8 % is 4 of them.
+        assert float(np.var(sums)) == pytest.approx(expected, rel=0.08), m
+        assert expected < m * tau_c
+    assert (8 * tau_c) / _sum_variance(8.0, beta, tau_c) > 3.0  # the short sums it overstated
+    assert _sum_variance(10_000.0, beta, tau_c) / (10_000 * tau_c) == pytest.approx(1.0, abs=0.01)
 
 
 def test_rows_hold_the_glr_accumulators_only_once_a_plant_uses_glr(

@@ -45,8 +45,9 @@ wolf" requirement: a poorly identified plant has a large C, not a false alarm).
   bias the calibration cannot).
 * ``glr`` — windowed GLR for a mean change of unknown size and onset (Willsky & Jones 1976;
   Lai 1995 on windowed/grid GLR): over candidate onsets τ on a grid of blocks of B samples
-  (the last K blocks plus the current partial one), √(2 GLR) = |Σ_{τ..k} z| / √(n_τ · τc), with
-  τc = (1 + β)/(1 − β) the long-run variance of the β-windowed z. Statistic in σ; change
+  (the last K blocks plus the current partial one), √(2 GLR) = |Σ_{τ..k} z| / √V(n_τ), with
+  V(m) = m τc − 2β (1 − β^m)/(1 − β)² the variance of a sum of m β-windowed z (autocorrelation
+  β^|lag|) and τc = (1 + β)/(1 − β) its long-run limit per sample. Statistic in σ; change
   time = the maximising onset.
 
 **Which parameters changed.** The windowed score normalised by the *long-run* information
@@ -279,6 +280,23 @@ _jit = nb.njit(cache=True, error_model="numpy", nogil=True)
 
 
 @_jit
+def _sum_variance(count: float, beta: float, tau_c: float) -> float:  # pragma: no cover
+    """Var(z(1) + … + z(m)) for m = `count` samples of a unit-variance z whose
+    autocorrelation is β^|lag| (the β-windowed score):
+
+        m (1 + β)/(1 − β) − 2β (1 − β^m)/(1 − β)²
+
+    The first term alone (m τc, the long-run variance) is the large-m limit. It overstates
+    the variance of short sums: 3.1× for m = 8 at β = 0.9, 1.6× for m = 24. Dividing by it
+    would shrink the GLR of a recent onset by up to √3, which is the onset a sudden change
+    has."""
+    if beta >= 1.0:
+        return count
+    gap = 1.0 - beta
+    return count * tau_c - 2.0 * beta * (1.0 - math.pow(beta, count)) / (gap * gap)
+
+
+@_jit
 def _update_rows(  # pragma: no cover - compiled
     n: int, p: int, states: np.ndarray, cfgs: np.ndarray, slots: np.ndarray, ok: np.ndarray,
     innov: np.ndarray, gamma: np.ndarray, theta: np.ndarray, seq: np.ndarray, t: np.ndarray,
@@ -433,14 +451,14 @@ def _update_rows(  # pragma: no cover - compiled
             for j in range(p):
                 S = X[o_cur + j]
                 cnt = X[_S_FILL]
-                v = abs(S) / math.sqrt(cnt * tau_c)
+                v = abs(S) / math.sqrt(_sum_variance(cnt, beta, tau_c))
                 if v > best:
                     best, onset = v, X[_S_SEQ0]
                 for b in range(nb_):
                     slot_b = (head - 1 - b) % K
                     S += X[o_blk + slot_b * p + j]
                     cnt += c[_C_BLOCK]
-                    v = abs(S) / math.sqrt(cnt * tau_c)
+                    v = abs(S) / math.sqrt(_sum_variance(cnt, beta, tau_c))
                     if v > best:
                         best, onset = v, X[o_bseq + slot_b]
             if X[_S_FILL] >= c[_C_BLOCK]:
