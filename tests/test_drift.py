@@ -224,7 +224,7 @@ def test_glr_normalises_a_sum_by_its_exact_variance(beta: float) -> None:
     e = rng.standard_normal(N) * np.sqrt(1.0 - beta * beta)
     z = np.empty(N)
     z[0] = rng.standard_normal()
-    for k in range(1, N):  # (a plain loop: 0.2 s)
+    for k in range(1, N):
         z[k] = beta * z[k - 1] + e[k]
     assert _sum_variance(1.0, beta, tau_c) == pytest.approx(1.0, rel=1e-12)
     for m in (1, 8, 24, 72):

@@ -287,9 +287,9 @@ def _sum_variance(count: float, beta: float, tau_c: float) -> float:  # pragma: 
         m (1 + β)/(1 − β) − 2β (1 − β^m)/(1 − β)²
 
     The first term alone (m τc, the long-run variance) is the large-m limit. It overstates
-    the variance of short sums: 3.1× for m = 8 at β = 0.9, 1.6× for m = 24. Dividing by it
-    would shrink the GLR of a recent onset by up to √3, which is the onset a sudden change
-    has."""
+    the variance of short sums: 3.1× for m = 8 at β = 0.9, 1.6× for m = 24, 19× for m = 1.
+    Dividing by it shrinks the GLR of a recent onset (√3.1 = 1.75× one block back, more
+    within the current block), and a sudden change has a recent onset."""
     if beta >= 1.0:
         return count
     gap = 1.0 - beta
