@@ -315,6 +315,7 @@ def _update_rows(  # pragma: no cover - compiled
     o_TB = o_TV + p
     o_D = o_TB + p  # detector accumulators
     z = np.empty(p)
+    root = np.empty(K + 1)  # GLR: √V of the sums from each candidate onset
     inv_var = np.empty(n)
     white = np.empty(n)
     for r in range(slots.shape[0]):
@@ -448,17 +449,21 @@ def _update_rows(  # pragma: no cover - compiled
             tau_c = (1.0 + beta) / (1.0 - beta) if beta < 1.0 else 1.0
             nb_ = int(X[_S_NB])
             head = int(X[_S_HEAD])
+            # (a sum's variance depends on its length only: once per onset, not per parameter)
+            cnt = X[_S_FILL]
+            root[0] = math.sqrt(_sum_variance(cnt, beta, tau_c))
+            for b in range(nb_):
+                cnt += c[_C_BLOCK]
+                root[b + 1] = math.sqrt(_sum_variance(cnt, beta, tau_c))
             for j in range(p):
                 S = X[o_cur + j]
-                cnt = X[_S_FILL]
-                v = abs(S) / math.sqrt(_sum_variance(cnt, beta, tau_c))
+                v = abs(S) / root[0]
                 if v > best:
                     best, onset = v, X[_S_SEQ0]
                 for b in range(nb_):
                     slot_b = (head - 1 - b) % K
                     S += X[o_blk + slot_b * p + j]
-                    cnt += c[_C_BLOCK]
-                    v = abs(S) / math.sqrt(_sum_variance(cnt, beta, tau_c))
+                    v = abs(S) / root[b + 1]
                     if v > best:
                         best, onset = v, X[o_bseq + slot_b]
             if X[_S_FILL] >= c[_C_BLOCK]:
