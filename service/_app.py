@@ -397,9 +397,15 @@ class WyndaService:
 
     def _admit(self, samples: Iterable[zenoh.Sample]) -> None:
         """Into the ingest queue as (plant id, payload, encoding), each sample, or dropped and
-        counted when either bound is reached (what is dropped is not copied out of Zenoh's
-        buffer). One lock acquisition for all of `samples`: the worker admits a whole pull at
-        once, and the per-sample cost is then Zenoh's own accessors (≈ 1.2 µs)."""
+        counted when either bound is reached. One lock acquisition for all of `samples`: the
+        worker admits a whole pull at once, and the per-sample cost is then Zenoh's own
+        accessors (≈ 2 µs in process: the sample, its key, its encoding, its bytes).
+
+        A payload's size is read from its copy, not from Zenoh's buffer beforehand (`len` of a
+        ZBytes costs ≈ 0.4 µs, of a bytes object nothing), unless the room left in the byte
+        budget is less than `limits.MAX_PAYLOAD_BYTES`: the same messages are admitted and
+        dropped either way, and a dropped one is copied only if it is larger than that limit
+        (a message the codec would refuse anyway)."""
         head = len(_SAMPLE_HEAD)
         queue = self._queue
         entries: list[tuple[str, bytes, str]] = []
@@ -409,9 +415,14 @@ class WyndaService:
             budget = self._byte_capacity - self._queued_bytes
             dropped = 0
             for sample in samples:
-                payload = sample.payload
-                size = len(payload)
-                if room <= 0 or size > budget:
+                data: bytes | None = None
+                if room > 0:
+                    payload = sample.payload
+                    if budget >= limits.MAX_PAYLOAD_BYTES or len(payload) <= budget:
+                        data = payload.to_bytes()
+                        if len(data) > budget:
+                            data = None
+                if data is None:
                     dropped += 1
                     # Its plant, for the fleet (`_note_lost`): ids no plant can have are
                     # not kept, and past _LOST_IDS of them every plant counts as lost.
@@ -423,14 +434,14 @@ class WyndaService:
                             self._lost_many = True
                     continue
                 room -= 1
-                budget -= size
+                budget -= len(data)
                 plant_id = str(sample.key_expr)[head:]
                 if self._unattributed:  # which publisher speaks for which plant, to name a miss
                     info = sample.source_info
                     if info is not None and info.source_id is not None:
                         self._sources[str(info.source_id)] = plant_id
                 encoding = sample.encoding  # (== is ≈ 0.2 µs cheaper than str(); measured)
-                append((plant_id, payload.to_bytes(),
+                append((plant_id, data,
                         _MSGPACK if encoding == _MSGPACK_ZENOH else str(encoding)))
             queue.extend(entries)
             self._queued_bytes = self._byte_capacity - budget
@@ -510,8 +521,14 @@ class WyndaService:
         devices and leaves it less CPU (soak phase 2: 1 MiB 96–152k samples/s applied, 4 MiB
         174k, unbounded 211k)."""
         queue = self._queue
+        with self._queue_lock:  # the usual micro-batch: all of it, no loop a message
+            if len(queue) <= limit and self._queued_bytes < byte_limit:
+                messages = list(queue)
+                queue.clear()
+                self._queued_bytes = 0
+                return messages
         popleft = queue.popleft
-        messages: list[tuple[str, bytes, str]] = []
+        messages = []
         append = messages.append
         drained = 0
         for _ in range(min(limit, len(queue))):

@@ -23,8 +23,10 @@ from service._store import Store
 @dataclass
 class _Payload:
     data: bytes
+    sized: int = 0  # how often its size was read from Zenoh's buffer (`len`)
 
     def __len__(self) -> int:
+        self.sized += 1
         return len(self.data)
 
     def to_bytes(self) -> bytes:
@@ -132,6 +134,28 @@ def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path
     assert [plant for plant, _, _ in svc._drain(100, 1)] == ["p3"]  # at least one message
     assert [plant for plant, _, _ in svc._drain(1, 2**40)] == ["p4"]  # the count limit too
     assert (len(svc._queue), svc._queued_bytes) == (1, 10)
+    svc._on_sample(_sample("p6", 10))  # type: ignore[arg-type]
+    assert [plant for plant, _, _ in svc._drain(2, 21)] == ["p5", "p6"]  # all of it fits
+    assert (len(svc._queue), svc._queued_bytes) == (0, 0)
+
+
+def test_a_payload_is_sized_from_its_copy_while_the_budget_has_room_for_any(
+        tmp_path: Path) -> None:
+    """With at least one largest message of room, a payload's size is that of its copy (the
+    ZBytes' own `len` costs ≈ 0.4 µs); closer to the bound it is read before copying. Either
+    way the same messages fit: one larger than the room left is dropped."""
+    svc = _service(tmp_path, queue_max_bytes=limits.MAX_PAYLOAD_BYTES + 100)
+    first = _sample("p0", 150)
+    svc._on_sample(first)  # type: ignore[arg-type]
+    assert first.payload.sized == 0
+    near = _sample("p1", 10)  # the room left is now below one largest message
+    svc._on_sample(near)  # type: ignore[arg-type]
+    assert near.payload.sized == 1
+    svc._drain(10, 2**40)
+    too_big = _sample("p2", limits.MAX_PAYLOAD_BYTES + 101)  # more than the whole budget
+    svc._on_sample(too_big)  # type: ignore[arg-type]
+    assert (len(svc._queue), svc._queued_bytes, svc._dropped) == (0, 0, 1)
+    assert svc._lost == {"p2"}
 
 
 def test_byte_budget_below_one_largest_message_is_refused(tmp_path: Path) -> None:
