@@ -401,11 +401,11 @@ class WyndaService:
         worker admits a whole pull at once, and the per-sample cost is then Zenoh's own
         accessors (≈ 2 µs in process: the sample, its key, its encoding, its bytes).
 
-        A payload's size is read from its copy, not from Zenoh's buffer beforehand (`len` of a
-        ZBytes costs ≈ 0.4 µs, of a bytes object nothing), unless the room left in the byte
-        budget is less than `limits.MAX_PAYLOAD_BYTES`: the same messages are admitted and
-        dropped either way, and a dropped one is copied only if it is larger than that limit
-        (a message the codec would refuse anyway)."""
+        A payload's size is read from its copy, not from Zenoh's buffer beforehand (which cost
+        0.06–0.2 µs a sample more in process), unless the room left in the byte budget is less
+        than `limits.MAX_PAYLOAD_BYTES`: the same messages are admitted and dropped either
+        way, and a dropped one is copied only if it is larger than that limit (a message the
+        codec would refuse anyway)."""
         head = len(_SAMPLE_HEAD)
         queue = self._queue
         entries: list[tuple[str, bytes, str]] = []

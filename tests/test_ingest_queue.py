@@ -141,9 +141,9 @@ def test_micro_batch_stops_once_its_payloads_reach_the_byte_limit(tmp_path: Path
 
 def test_a_payload_is_sized_from_its_copy_while_the_budget_has_room_for_any(
         tmp_path: Path) -> None:
-    """With at least one largest message of room, a payload's size is that of its copy (the
-    ZBytes' own `len` costs ≈ 0.4 µs); closer to the bound it is read before copying. Either
-    way the same messages fit: one larger than the room left is dropped."""
+    """With at least one largest message of room, a payload's size is that of its copy
+    (reading it from Zenoh's buffer first costs time); closer to the bound it is read before
+    copying. Either way the same messages fit: one larger than the room left is dropped."""
     svc = _service(tmp_path, queue_max_bytes=limits.MAX_PAYLOAD_BYTES + 100)
     first = _sample("p0", 150)
     svc._on_sample(first)  # type: ignore[arg-type]
