@@ -70,6 +70,9 @@ def test_report_says_which_targets_are_missed_and_by_how_much() -> None:
     assert "| step (2, 6) | 10 µs | 80 µs | 0.125 | ≤ 0.35 | met |" in text
     assert "Quick mode" in text
     assert "## Machine and versions" in text
+    assert "speed probe" not in text  # (none was passed)
+    probed = render([outcome], "quick", "python -m bench --quick", 3.0, (0.0514, 0.0626))
+    assert "| speed probe | 51 ms before the scripts, 63 ms after" in probed
 
 
 def test_report_names_a_script_that_did_not_complete() -> None:
