@@ -111,14 +111,17 @@ def _status_text(status: int | None, bound: float) -> str:
 # --- the report -----------------------------------------------------------------------------
 
 
-def speed_probe(repeats: int = 5) -> float:
-    """Seconds a fixed pure-Python loop takes, the best of `repeats`: how fast this machine is
+PROBE_REPEATS = 5
+
+
+def speed_probe() -> float:
+    """Seconds a fixed pure-Python loop takes, the best of PROBE_REPEATS: how fast this machine is
     at the moment of a run. The shared 2-vCPU machines here have measured 1.4–2× apart from
     one day to the next with the same code (bench/codec.py's single-Sample decode 2.36 µs on
     one day, 3.3–3.5 µs on another, and the older code as slow beside it), so two reports'
     figures compare only together with their probes."""
     best = float("inf")
-    for _ in range(repeats):
+    for _ in range(PROBE_REPEATS):
         began = time.perf_counter()
         total = 0
         for i in range(1_000_000):
@@ -161,7 +164,7 @@ def machine(probes: tuple[float, float] | None = None) -> list[tuple[str, str]]:
     if probes is not None:
         rows.append(("speed probe", f"{probes[0] * 1e3:.0f} ms before the scripts, "
                      f"{probes[1] * 1e3:.0f} ms after (`run_all.speed_probe`: a fixed "
-                     "pure-Python loop, best of 5; lower is faster)"))
+                     f"pure-Python loop, best of {PROBE_REPEATS}; lower is faster)"))
     return rows
 
 
