@@ -617,6 +617,14 @@ class WyndaService:
             self._pull()
             if trim.due(len(self._queue), self._dropped, time.monotonic()):
                 _release_freed_memory()
+            if not self._queue and not self._stopping.is_set():
+                rest = next_start - time.perf_counter()
+                if rest > 0.0:
+                    # The next micro-batch waits for the linger's end anyway: sleep until
+                    # then and look again, rather than have the doorbell wake us for the
+                    # next sample only to sleep the rest of the linger.
+                    time.sleep(rest)
+                    self._pull()
             if not self._queue:
                 if self._stopping.is_set():
                     self._pull(wait=1.0)  # what the inbox still holds (the doorbell quits)
