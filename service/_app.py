@@ -617,14 +617,18 @@ class WyndaService:
             self._pull()
             if trim.due(len(self._queue), self._dropped, time.monotonic()):
                 _release_freed_memory()
-            if not self._queue and not self._stopping.is_set():
-                rest = next_start - time.perf_counter()
-                if rest > 0.0:
-                    # The next micro-batch waits for the linger's end anyway: sleep until
-                    # then and look again, rather than have the doorbell wake us for the
-                    # next sample only to sleep the rest of the linger.
-                    time.sleep(rest)
-                    self._pull()
+            rest = next_start - time.perf_counter()
+            if rest > 0.0 and not self._stopping.is_set():
+                # A micro-batch costs 0.3–0.9 ms before its first sample (numpy calls
+                # on small arrays); started back to back at a moderate load, each would carry
+                # only a few samples, and that fixed cost would keep the worker busy at any
+                # rate (measured at 20,000 samples/s: 84 % of a core, 70 % with a 1 ms linger).
+                # Under a heavy load a micro-batch outlasts the linger and the next starts at
+                # once. Slept before the idle check, even with nothing queued: the next
+                # micro-batch could not start sooner, and going idle here would only have the
+                # doorbell wake us for the next sample to sleep the rest of the linger.
+                time.sleep(rest)
+                self._pull()
             if not self._queue:
                 if self._stopping.is_set():
                     self._pull(wait=1.0)  # what the inbox still holds (the doorbell quits)
@@ -638,16 +642,6 @@ class WyndaService:
                     self._wake.clear()
                     self._worker_idle.clear()
                     self._pull()
-            rest = next_start - time.perf_counter()
-            if rest > 0.0 and not self._stopping.is_set():
-                # A micro-batch costs 0.3–0.9 ms before its first sample (numpy calls
-                # on small arrays); started back to back at a moderate load, each would carry
-                # only a few samples, and that fixed cost would keep the worker busy at any
-                # rate (measured at 20,000 samples/s: 84 % of a core, 70 % with a 1 ms linger).
-                # Under a heavy load a micro-batch outlasts the linger and the next starts at
-                # once.
-                time.sleep(rest)
-                self._pull()
             loop_start = time.perf_counter()
             began, period = loop_start, loop_start - began
             next_start = began + linger
